@@ -3,7 +3,7 @@
     python benchmarks/depth_step_time.py                      # tiny widths, 64x128, batch 2, CPU
     python benchmarks/depth_step_time.py --device cuda --size 320x960 --batch 8 --full --amp fp16
 
-One real training step of ``dms_ray.depth.training.train_step`` (forward, the multi-scale
+One real training step of ``dms_ray.depth.step.train_step`` (forward, the multi-scale
 minimum-reprojection loss + smoothness, backward, gradient clipping, Adam) per registered
 backbone, on a fixed batch of a synthetic scene (exact rendered ll / c / rr views). For each
 backbone the 1-view and 4-view steps alternate in the same run (after a warm-up), so drift of a
@@ -21,7 +21,9 @@ import torch
 
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.depth.backbones import build_backbone, is_stereo, list_backbones, tiny_kwargs
-from dms_ray.depth.training import LossConfig, StepState, collate, move_batch, train_step
+from dms_ray.depth.batch import collate, move_batch
+from dms_ray.depth.config import LossConfig
+from dms_ray.depth.step import StepState, train_step
 
 VIEWS_1 = {"right": 1.0}
 VIEWS_4 = {"right": 1.0, "ll": -1.0, "rr": 2.0, "c": 0.5}

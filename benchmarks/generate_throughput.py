@@ -19,7 +19,8 @@ import torch
 from dms_ray.config import load_config
 from dms_ray.data.sample import held_out_synthetic
 from dms_ray.data.shards import SYNTHETIC_VIEW_COLUMNS, write_stereo_shards
-from dms_ray.generate import GenerateConfig, run_generate
+from dms_ray.distributed.generate import run_generate
+from dms_ray.generator.plan import GenerateConfig
 from dms_ray.generator.model import load
 from dms_ray.generator.sampler import DMSGenerator, StereoInput
 from dms_ray.views import parse_views

@@ -12,7 +12,7 @@ import argparse
 
 from dms_ray.config import load_config
 from dms_ray.generator.config import GeneratorJobConfig
-from dms_ray.train_generator import seconds_per_step
+from dms_ray.generator.loop import seconds_per_step
 
 
 def main() -> int:

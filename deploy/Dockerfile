@@ -12,9 +12,10 @@ COPY --chown=ray:users conf ./conf
 
 # torch from the CUDA index that matches the base image; the rest from PyPI. Ray is already in
 # the base image at the pinned version, so pip keeps it.
+# mlflow[auth]: the basic-auth app of deploy/mlflow/mlflow-server.yaml (Flask-WTF).
 RUN pip install --no-cache-dir "torch>=2.4,<3" \
- && pip install --no-cache-dir -e . \
- && python -c "import dms_ray, diffusers, mlflow; print('dms-ray image ok')"
+ && pip install --no-cache-dir -e . "mlflow[auth]>=3,<4" \
+ && python -c "import dms_ray, diffusers, mlflow, flask_wtf; print('dms-ray image ok')"
 
 ENV HF_HUB_OFFLINE=1 \
     DMS_RUNS_DIR=/mnt/runs

@@ -1,4 +1,4 @@
-"""Geometric baselines the generated views are compared with (issue 7).
+"""Geometric baselines the generated views are compared with.
 
 * :func:`forward_warp` — splat a source image to another baseline position with a disparity map
   and a z-buffer, then fill the disoccluded holes along the row from the background side. This is
@@ -10,7 +10,7 @@
 * :func:`opencv_sgbm` — OpenCV's StereoSGBM with the settings of
   ``benchmarks/sgm_vs_opencv.py`` (8 paths, penalties 8·3·b² / 32·3·b²).
 
-Geometry (DESIGN.md contract): a left pixel ``x`` with disparity ``d`` is seen by the view at
+Geometry (docs/DESIGN.md contract): a left pixel ``x`` with disparity ``d`` is seen by the view at
 position ``s`` at ``x - s·d``. A right pixel ``x_r`` with right disparity ``d_r`` is the left
 pixel ``x_r + d_r``, so the view at ``s`` sees it at ``x_r - (s - 1)·d_r``. Hence
 ``shift = s - base(source)``: ``s`` from the left image, ``s - 1`` from the right image.
@@ -155,7 +155,7 @@ def sgm_disparities(left: np.ndarray, right: np.ndarray, max_disp: int
 
     The right disparity swaps the roles by flipping the pair horizontally: in mirrored
     coordinates the right image is a "left" image whose pixel ``x'`` matches the mirrored left
-    image at ``x' - d``, the DESIGN.md convention. Rows SGM rejected entirely become 0.
+    image at ``x' - d``, the docs/DESIGN.md convention. Rows SGM rejected entirely become 0.
     """
     disp_l = sgm(left, right, max_disp)
     flip_r = np.ascontiguousarray(right[:, ::-1])

@@ -15,10 +15,23 @@ import csv
 import io
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from dms_ray.tracking import TrackingConfig
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """``jobs/compare.py`` settings: which sweep to tabulate and where the tables go."""
+
+    experiment: str = ""  # MLflow experiment of the sweep
+    parent: str | None = None  # parent run id (None: the newest sweep parent; "all": every run)
+    output: str = "outputs/compare"
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
 
 METRICS: tuple[str, ...] = ("epe_all", "epe_occ", "epe_oof", "px3_all", "px3_occ", "px3_oof")
 HEADERS = {"epe_all": "EPE All", "epe_occ": "EPE Occ", "epe_oof": "EPE Oof",
@@ -139,3 +152,45 @@ def bar_chart(rows: Sequence[Row], path: str | Path, metrics: Sequence[str] = EP
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def latest_parent(experiment: str, tracking_uri: str | None) -> str | None:
+    """The newest run of the experiment tagged as a sweep parent."""
+    return next((r["run_id"] for r in runs_table(experiment, tracking_uri, status="")
+                 if r["params"].get("sweep.role") == "parent"), None)
+
+
+def write_comparison(cfg: CompareConfig) -> int:
+    """Tables and chart of ``cfg.experiment`` into ``cfg.output``, logged to the parent run;
+    prints the table. Exit status 1 when there is nothing to compare."""
+    import sys
+
+    from dms_ray.data.shards import atomic_write_bytes
+
+    if not cfg.experiment:
+        print("compare: error: --experiment is required", file=sys.stderr)
+        return 2
+    uri = cfg.tracking.tracking_uri
+    parent = cfg.parent or latest_parent(cfg.experiment, uri)
+    parent = None if parent == "all" else parent
+    rows = aggregate(runs_table(cfg.experiment, uri, parent_run_id=parent))
+    if not rows:
+        print(f"no finished runs with 'backbone' and 'label' params in {cfg.experiment!r}", file=sys.stderr)
+        return 1
+    out = Path(cfg.output)
+    md = to_markdown(rows, title=f"{cfg.experiment} ablation")
+    atomic_write_bytes(out / "ablation.md", md.encode())
+    atomic_write_bytes(out / "ablation.csv", to_csv(rows).encode())
+    chart = bar_chart(rows, out / "ablation.png")
+    print(md)
+    print(f"tables: {out}/ablation.md, {out}/ablation.csv; chart: {chart}")
+    if parent:
+        import mlflow
+
+        from dms_ray.tracking import resolve_uri
+
+        client = mlflow.MlflowClient(resolve_uri(uri))
+        for f in ("ablation.md", "ablation.csv", "ablation.png"):
+            client.log_artifact(parent, str(out / f), "compare")
+        print(f"logged to parent run {parent}")
+    return 0

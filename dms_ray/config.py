@@ -10,6 +10,7 @@ the key or the file.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -65,26 +66,70 @@ def deep_merge(base: Mapping[str, Any], top: Mapping[str, Any]) -> dict[str, Any
     return out
 
 
+class RawValue(str):
+    """An override value as typed on the command line. It is parsed by the type of the field it
+    sets (:func:`parse_raw`), so ``mixed_precision=no`` stays the string ``"no"`` while
+    ``enabled=no`` is ``False``, and ``lr=1e-4`` is a float."""
+
+
+_NULLS = ("null", "none", "~")
+_TRUE = ("true", "yes", "on", "y")
+_FALSE = ("false", "no", "off", "n")
+
+
 def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
-    """``["train.lr=1e-4", "views=[ll, rr]"]`` -> nested dict. Values are parsed as YAML."""
+    """``["train.lr=1e-4", "views=[ll, rr]"]`` -> nested dict of :class:`RawValue` leaves, typed
+    later by the fields they set."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
             raise ConfigError(f"override {item!r}: expected KEY=VALUE")
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"override {item!r}: value is not valid YAML: {exc}") from exc
         node = out
         parts = key.split(".")
         for part in parts[:-1]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r}: {part!r} is set both as a value and a section")
-        node[parts[-1]] = value
+        node[parts[-1]] = RawValue(raw.strip())
     return out
+
+
+_FLOAT_RE = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")  # 1e-4: a string in YAML 1.1
+
+
+def _yaml_value(raw: RawValue, key: str) -> Any:
+    try:
+        value = yaml.safe_load(raw) if raw else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{key}: {str(raw)!r} is not valid YAML: {exc}") from exc
+    return _numbers(value)
+
+
+def _numbers(value: Any) -> Any:
+    if isinstance(value, str) and _FLOAT_RE.match(value):
+        return float(value)
+    if isinstance(value, dict):
+        return {k: _numbers(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_numbers(v) for v in value]
+    return value
+
+
+def _plain(value: Any, key: str) -> Any:
+    """Untyped values (an ``Any`` field, e.g. a free-form section): raw leaves read as YAML."""
+    if isinstance(value, RawValue):
+        return _yaml_value(value, key)
+    if isinstance(value, Mapping):
+        return {k: _plain(v, f"{key}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(v, key) for v in value)
+    return value
+
+
+def _quoted(raw: str) -> bool:
+    return len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\""
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,6 +152,11 @@ def from_dict(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
     kwargs = {}
     for name, value in data.items():
         key = f"{where}.{name}" if where else name
+        default = _field_default(fields[name])
+        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
+            # a section given in YAML starts from the field's own default (a job's tracking
+            # section keeps that job's experiment name), not from the section class's defaults
+            value = deep_merge(to_dict(default), value)
         kwargs[name] = _coerce(hints[name], value, key)
     try:
         return cls(**kwargs)
@@ -116,15 +166,59 @@ def from_dict(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
         raise ConfigError(f"{where or cls.__name__}: {exc}") from exc
 
 
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _parse_raw(tp: Any, origin: Any, args: tuple[Any, ...], raw: RawValue, key: str) -> Any:
+    """A command-line value read the way its field expects (strings stay strings)."""
+    if _quoted(raw):
+        return str(_yaml_value(raw, key))
+    low = raw.lower()
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and low in (*_NULLS, ""):
+            return None
+        return raw  # each member of the union reads the raw value its own way
+    if tp is str:
+        return str(raw)
+    if origin is typing.Literal:
+        return str(raw) if raw in args else _yaml_value(raw, key)
+    if tp is bool:
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise ConfigError(f"{key}: expected true/false (yes/no, on/off), got {str(raw)!r}")
+    if tp is int:
+        try:
+            return int(raw)
+        except ValueError:
+            raise ConfigError(f"{key}: expected an integer, got {str(raw)!r}") from None
+    if tp is float:
+        try:
+            return float(raw)
+        except ValueError:
+            raise ConfigError(f"{key}: expected a number, got {str(raw)!r}") from None
+    if origin in (tuple, list, Sequence) and not raw.startswith("["):
+        return [RawValue(v.strip()) for v in raw.split(",") if v.strip()]
+    return _yaml_value(raw, key)
 
 
 def _coerce(tp: Any, value: Any, key: str) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
+    if isinstance(value, RawValue):
+        value = _parse_raw(tp, origin, args, value, key)
     if tp is Any:
-        return value
+        return _plain(value, key)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None

@@ -23,7 +23,19 @@ from dms_ray.data.codec import decode_png
 from dms_ray.data.shards import StereoSample, read_stereo_shards, read_table
 from dms_ray.generator.evaluation import psnr, ssim
 from dms_ray.pictures import warp_to_left
+from dms_ray.tracking import TrackingConfig
 from dms_ray.views import STANDARD, ViewSpec, get_view
+
+
+@dataclass(frozen=True)
+class EvalViewsConfig:
+    """``jobs/eval_views.py`` settings."""
+
+    data: str = ""  # stereo shards the views were generated from
+    views: str = ""  # generated-view folder (OUTPUT/views of the generation job)
+    only: tuple[str, ...] = ()  # view names to score (empty: all present)
+    output: str = ""  # where eval_views.md / .csv go ("": beside the view folder, in eval/)
+    tracking: TrackingConfig = field(default_factory=lambda: TrackingConfig(experiment="dms-eval-views"))
 
 
 def ground_truth_image(sample: StereoSample, view: ViewSpec) -> np.ndarray | None:
@@ -147,3 +159,33 @@ def evaluate_folder(stereo_dir: str | Path, views_dir: str | Path, view_names: S
     views = [get_view(n) if n not in STANDARD else STANDARD[n] for n in names]
     samples = (s for s in read_stereo_shards(stereo_dir) if s.sample_id in generated)
     return score_views(samples, generated, views)
+
+
+def run_eval_views(cfg: EvalViewsConfig) -> int:
+    """Score ``cfg.views`` against ``cfg.data``, write the tables, log them; exit status."""
+    import sys
+
+    from dms_ray.data.shards import atomic_write_bytes
+
+    if not cfg.data or not cfg.views:
+        print("eval_views: error: --data and --views are required", file=sys.stderr)
+        return 2
+    rows = evaluate_folder(cfg.data, cfg.views, list(cfg.only) or None)
+    out = Path(cfg.output) if cfg.output else Path(cfg.views).resolve().parent / "eval"
+    md, csv_text = to_markdown(rows), to_csv(rows)
+    atomic_write_bytes(out / "eval_views.md", md.encode())
+    atomic_write_bytes(out / "eval_views.csv", csv_text.encode())
+    print(md)
+    print(f"tables: {out}/eval_views.md, {out}/eval_views.csv")
+    if cfg.tracking.enabled:
+        from dms_ray import tracking
+
+        t = cfg.tracking
+        params = {"data": str(Path(cfg.data).resolve()), "views": str(Path(cfg.views).resolve())}
+        with tracking.start_run(t.experiment, t.run_name or Path(cfg.views).resolve().parent.name,
+                                t.tracking_uri, params=params):
+            tracking.log_metrics({f"{r['view']}_{k}": r[k] for r in rows
+                                  for k in ("psnr", "ssim", "copy_psnr", "copy_ssim", "warp_err")})
+            tracking.log_artifact(out / "eval_views.md")
+            tracking.log_artifact(out / "eval_views.csv")
+    return 0

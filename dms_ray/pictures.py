@@ -89,7 +89,7 @@ def error_map(pred: np.ndarray, gt: np.ndarray, max_err_px: float = 5.0) -> np.n
 
 
 def warp_to_left(image: np.ndarray, disp_left_px: np.ndarray, position: float) -> np.ndarray:
-    """Fetch, for each left pixel x, the view at ``position`` at x − s·d (DESIGN.md convention);
+    """Fetch, for each left pixel x, the view at ``position`` at x − s·d (docs/DESIGN.md convention);
     bilinear; samples outside the frame and NaN disparity are black."""
     h, w = disp_left_px.shape
     d = np.nan_to_num(disp_left_px.astype(np.float32), nan=0.0)

@@ -3,17 +3,25 @@
 Embedded default: a SQLite store at an absolute path under the run folder (``./runs`` or
 ``$DMS_RUNS_DIR``) with an explicit artifact location beside it. MLflow 3 refuses the plain file
 store, and without an explicit artifact location a Ray job's artifacts land in Ray's temporary
-working directory and vanish (DESIGN.md, "Facts about this environment").
+working directory and vanish (docs/DESIGN.md, "Environment facts").
+
+How a run ends: FINISHED, FAILED on an exception (``mlflow.start_run``'s own ``__exit__``),
+KILLED on SIGINT, or on SIGTERM where the job's entry point turned it into an exception with
+:func:`stop_signals`. A SIGKILL cannot be handled: the run stays RUNNING until the job is re-run
+and resumes it (same run id, RUNNING again, then FINISHED).
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import signal
 import subprocess
 import tempfile
+import threading
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +32,77 @@ from dms_ray.config import flatten
 log = logging.getLogger(__name__)
 
 MAX_PARAM_CHARS = 6000  # MLflow's limit for a param value
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """The ``tracking:`` section of every job's config (each job sets its own ``experiment``
+    default with ``field(default_factory=lambda: TrackingConfig(experiment=...))``)."""
+
+    enabled: bool = True
+    experiment: str = "dms"
+    tracking_uri: str | None = None  # None: $MLFLOW_TRACKING_URI or sqlite under ./runs
+    run_name: str | None = None  # None: the job picks one (output folder or config name)
+    parent_run_id: str | None = None  # nest this run under another (one nested run per trial)
+    image_every: int = 1  # log pictures at every n-th validation
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGINT, raised in the main thread by :func:`stop_signals`' handler."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum  # what a shell reports for a process killed by the signal
+
+
+@contextmanager
+def stop_signals(signals: tuple[int, ...] = (signal.SIGTERM, signal.SIGINT)) -> Iterator[None]:
+    """For the block, the first SIGTERM/SIGINT raises :class:`Interrupted` in the main thread,
+    so every ``with`` unwinds: an MLflow run of :func:`start_run` ends KILLED, a checkpoint
+    staging folder is removed. Later signals are ignored while that happens (SIGKILL still
+    works). The previous handlers come back at the end. A no-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    stopping: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        if stopping:
+            log.warning("%s again: already stopping (SIGKILL to force)", signal.Signals(signum).name)
+            return
+        stopping.append(signum)
+        log.warning("%s: stopping (the MLflow run ends KILLED)", signal.Signals(signum).name)
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signals}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def end_run_if_running(run_id: str | None, status: str = "KILLED",
+                       tracking_uri: str | None = None) -> bool:
+    """Set the status of run ``run_id`` if it is still RUNNING (a driver whose rank-0 worker,
+    which held the run, was killed with it); True if it was changed."""
+    if not run_id:
+        return False
+    import mlflow
+
+    try:
+        client = mlflow.MlflowClient(resolve_uri(tracking_uri))
+        if client.get_run(run_id).info.status != "RUNNING":
+            return False
+        client.set_terminated(run_id, status=status)
+        return True
+    except Exception as exc:  # best effort, on the way out
+        log.warning("could not end MLflow run %s as %s: %s", run_id, status, exc)
+        return False
 
 
 def runs_dir() -> Path:
@@ -111,7 +190,11 @@ def start_run(
     ) as run:
         if params:
             log_params(params)
-        yield run
+        try:
+            yield run
+        except KeyboardInterrupt:  # SIGINT, or SIGTERM through stop_signals: not a failure
+            mlflow.end_run("KILLED")  # mlflow's own __exit__ would say FAILED
+            raise
 
 
 def log_params(params: Mapping[str, Any] | Any) -> None:

@@ -4,7 +4,7 @@ A view is produced from a *source* camera (``left`` at position 0, ``right`` at 
 asking the generator to move "to left" or "to right"; upscaling the source by ``rescale`` X
 before sampling and resizing the result back moves by 1/X of the baseline instead of a full one.
 
-**Contract** (DESIGN.md): ``position = base(source) + sign(prompt) / rescale``;
+**Contract** (docs/DESIGN.md): ``position = base(source) + sign(prompt) / rescale``;
 a left pixel ``(x, y)`` is seen by the view at position ``s`` at ``(x - s * d, y)``.
 Real views have no prompt: ``l`` is at 0 and ``r`` at 1.
 """

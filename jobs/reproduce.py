@@ -1,4 +1,4 @@
-"""Reproduce the DMS paper's claims at small scale and write docs/RESULTS.md (issue 7).
+"""Reproduce the DMS paper's claims at small scale and write docs/RESULTS.md.
 
     python jobs/reproduce.py --quick --output /tmp/results   # minutes: CI's smoke test
     python jobs/reproduce.py                                  # about an hour on 2 CPU cores

@@ -2,37 +2,38 @@
 
     python jobs/sweep.py --config conf/sweep/debug.yaml --tracking-uri sqlite:////ABS/runs/mlflow.db
     python jobs/sweep.py --config conf/sweep/kitti.yaml --tracking-uri http://mlflow:5000 --generate-missing
+
+Exit status: 0 every trial finished (or ASHA stopped it early), 1 a trial failed (each one is
+listed), 2 a setup error (config, views, resources) before any trial started.
 """
 
 from __future__ import annotations
 
 import sys
 
-from dms_ray.cli import flag, job_parser, resolve_config, setup_logging
+from dms_ray.cli import OUTPUT, TRACKING_URI, config_from_args, fail, job_parser
 from dms_ray.data.views_io import MissingViewError
 from dms_ray.sweep import SweepConfig, SweepError, run_sweep
 
+FLAGS = (OUTPUT, TRACKING_URI)
+
 
 def main(argv: list[str] | None = None) -> int:
-    p = job_parser(__doc__.splitlines()[0], default_config="conf/sweep/debug.yaml")
-    p.add_argument("--tracking-uri", help="MLflow URI: sqlite:////ABS/PATH.db or http://HOST:PORT; "
-                   "none = tracking.tracking_uri, else sqlite under ./runs")
-    p.add_argument("--generate-missing", action="store_true",
-                   help="first generate the views the trials need that the view folder lacks")
-    p.add_argument("--output", help="sweep output folder (data, trials, Tune state, compare)")
-    p.add_argument("--no-compare", dest="compare", action="store_false",
-                   help="skip the ablation table at the end")
+    p = job_parser(__doc__, FLAGS, default_config="conf/sweep/debug.yaml")
+    p.add_argument("--generate-missing", action="store_true", help="first generate the views trials lack")
+    p.add_argument("--no-compare", dest="compare", action="store_false", default=None,
+                   help="skip the ablation table at the end (default: the config's compare)")
     args = p.parse_args(argv)
-    setup_logging(args.log_level)
-    cfg = resolve_config(SweepConfig, args, flag("output", args.output))
+    cfg = config_from_args(SweepConfig, args, FLAGS)
     try:
-        result = run_sweep(cfg, tracking_uri=args.tracking_uri,
-                           generate_missing=args.generate_missing, compare=args.compare)
+        result = run_sweep(cfg, generate_missing=args.generate_missing, compare=args.compare)
     except (SweepError, MissingViewError) as exc:
-        print(f"sweep error: {exc}", file=sys.stderr)
-        return 2
+        return fail("sweep", exc)
     print(result.report())
-    return 0 if result.finished else 1
+    failed = ", ".join(f"{t.trial_id} ({t.backbone} {t.label})" for t in result.failures)
+    if failed:
+        print(f"sweep: {len(result.failures)} trial(s) failed: {failed}", file=sys.stderr)
+    return 1 if failed or not result.finished else 0
 
 
 if __name__ == "__main__":

@@ -1,47 +1,45 @@
 """Fine-tune the DMS generator on stereo shards (Ray Train v2; resumable).
 
-    python jobs/train_generator.py --config conf/generator/tiny.yaml \
-        --data /data/shards --output /work/runs/gen [--max-steps N] [KEY=VALUE ...]
+    python jobs/train_generator.py --config conf/generator/sd2_kitti.yaml \
+        --data /data/shards/kitti15 --output /runs/generator model.pretrained=/models/sd2
 
-Re-running the same command resumes from the latest checkpoint in --output. ``--export DIR``
-then writes the latest checkpoint's inference model (EMA UNet, fp16) to DIR;
-``--make-tiny-data DIR`` first writes the bundled tiny model's training shards to DIR (if absent)
-and trains on them.
-"""
+Re-running the same command resumes from the latest checkpoint in --output. --export DIR then
+writes the latest checkpoint's inference model (EMA UNet, fp16) to DIR; --make-tiny-data DIR
+first writes the bundled tiny model's training shards to DIR (if absent) and trains on them.
+SIGTERM/SIGINT stop it cleanly: the MLflow run ends KILLED, exit status 143/130."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
-from dms_ray.cli import flag, job_parser, resolve_config, setup_logging
-from dms_ray.generator.config import GeneratorJobConfig
+from dms_ray import tracking
+from dms_ray.cli import config_from_args, job_parser
+from dms_ray.distributed.train_generator import run
+from dms_ray.generator.checkpoints import export_model
+from dms_ray.generator.config import FLAGS, GeneratorJobConfig
 from dms_ray.generator.tiny_data import write_tiny_training_data
-from dms_ray.train_generator import export_model, run
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = job_parser(__doc__.splitlines()[0], default_config="conf/generator/tiny.yaml")
-    parser.add_argument("--data", nargs="+", help="stereo shard folder(s)")
-    parser.add_argument("--output", help="run folder (checkpoints, MLflow store)")
-    parser.add_argument("--max-steps", type=int, help="train until this global step")
-    parser.add_argument("--make-tiny-data", metavar="DIR", help="write the tiny training set")
+    parser = job_parser(__doc__, FLAGS, default_config="conf/generator/tiny.yaml")
+    parser.add_argument("--make-tiny-data", metavar="DIR", help="write the tiny training set, train on it")
     parser.add_argument("--export", metavar="DIR", help="export the final model to DIR")
     args = parser.parse_args(argv)
-    setup_logging(args.log_level)
-    data = args.data
     if args.make_tiny_data:
         root = Path(args.make_tiny_data)
-        if not (root / "synthetic").is_dir():
+        if not (root / "synthetic").is_dir():  # written once, reused
             write_tiny_training_data(root)
-        data = [str(root / "synthetic"), str(root / "middlebury")]
-    cfg = resolve_config(GeneratorJobConfig, args, [
-        *flag("data.shards", data), *flag("output", args.output),
-        *flag("train.max_steps", args.max_steps),
-    ])
-    result = run(cfg)
-    print(f"done: global_step {int(result.get('global_step', 0))}, "
-          f"checkpoint {result.get('checkpoint')}")
-    if args.export and result.get("checkpoint"):
+        args.overrides.insert(0, f"data.shards=[{root / 'synthetic'}, {root / 'middlebury'}]")
+    cfg = config_from_args(GeneratorJobConfig, args, FLAGS)
+    try:
+        with tracking.stop_signals():  # SIGTERM unwinds like Ctrl-C: the MLflow run ends KILLED
+            result = run(cfg)
+    except tracking.Interrupted as exc:
+        print(f"train_generator: {exc}", file=sys.stderr)
+        return exc.exit_code
+    print(f"done: global_step {int(result.get('global_step', 0))}, checkpoint {result.get('checkpoint')}")
+    if args.export and result.get("checkpoint"):  # the inference model: EMA UNet, fp16
         print(f"exported to {export_model(result['checkpoint'], args.export)}")
     return 0
 

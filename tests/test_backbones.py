@@ -34,15 +34,15 @@ from dms_ray.depth.backbones import (
 from dms_ray.depth.backbones.common import build_volume, group_correlation, soft_argmin
 from dms_ray.depth.backbones.pasmnet import (
     attention_disparity,
+    attention_valid_mask,
     disparity_band_mask,
-    valid_mask,
+    fill_invalid,
 )
 from dms_ray.depth.backbones.raft_stereo import CorrPyramid1D, convex_upsample
 
 H, W = 64, 128
-EXPECTED = {"gwcnet", "monodepth2", "pasmnet", "raft_stereo", "stereonet"}
-
-
+EXPECTED = {"cfnet", "gwcnet", "igev_stereo", "monodepth2", "pasmnet", "raft_stereo",
+            "stereonet"}
 
 
 def make_net(name: str, **overrides) -> nn.Module:
@@ -94,7 +94,7 @@ def test_shifted_pair_follows_the_convention():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_registry_has_the_five_networks_with_tiny_configs():
+def test_registry_has_the_networks_with_tiny_configs():
     assert EXPECTED <= set(list_backbones())
     assert list_backbones() == sorted(BACKBONES)
     for name in list_backbones():
@@ -237,7 +237,10 @@ def test_output_contract(name):
         validate_output(full, H, W, max_disp, name)
         solo = run_backbone(net, left[1:2], right[1:2])
     assert float(full["disp"][1].std()) > 1e-3
-    torch.testing.assert_close(solo["disp"], full["disp"][1:2], rtol=1e-4, atol=1e-4)
+    # PASMnet thresholds the attention mass (valid mask): rounding differences between batch
+    # sizes can flip a pixel of it, which moves the refined output near it a little
+    atol = 1e-2 if name == "pasmnet" else 1e-4
+    torch.testing.assert_close(solo["disp"], full["disp"][1:2], rtol=1e-4, atol=atol)
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
@@ -277,7 +280,8 @@ def test_input_checks(name):
             net(good, torch.rand(1, 3, H, 2 * W))
 
 
-@pytest.mark.parametrize("name", sorted(EXPECTED))
+# (the newer networks have their own self-supervised learning tests in test_backbones_train.py)
+@pytest.mark.parametrize("name", ["gwcnet", "monodepth2", "pasmnet", "raft_stereo", "stereonet"])
 def test_a_few_adam_steps_lower_the_supervised_loss(name):
     """15 steps on one fixed pair with exact disparity: the L1 over all outputs must fall.
 
@@ -345,12 +349,32 @@ def test_parallax_attention_regression_and_valid_mask():
     for x in range(w):
         att[0, 0, x, max(x - d_true, 0)] = 1.0
     assert attention_disparity(att)[0, 0, 0].tolist() == [0, 1, 2, 2, 2, 2, 2, 2]
-    # right pixel x' attends left x' + 2: the two rightmost left pixels are never attended
+    # right pixel x' attends left x' + 2: the two leftmost left pixels are never attended
     att_l2r = torch.zeros(1, 1, w, w)
     for xr in range(w - d_true):
         att_l2r[0, 0, xr, xr + d_true] = 1.0
-    v = valid_mask(att_l2r)[0, 0, 0]
-    assert v[:2].tolist() == [0.0, 0.0] and torch.allclose(v[2:], torch.tanh(torch.tensor(5.0)))
+    v = attention_valid_mask(att_l2r, morphology=False)[0, 0, 0]
+    assert v.tolist() == [0.0, 0.0] + [1.0] * (w - 2)
+
+
+def test_invalid_pixels_take_the_nearest_valid_value_of_their_row():
+    disp = torch.tensor([[5.0, 1.0, 2.0, 3.0, 4.0, 6.0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
+    valid = torch.tensor([[0.0, 1, 0, 0, 1, 0], [0.0, 0, 0, 0, 0, 0]])
+    out = fill_invalid(disp.view(1, 1, 2, 6), valid.view(1, 1, 2, 6))[0, 0]
+    assert out[0].tolist() == [1.0, 1.0, 1.0, 1.0, 4.0, 4.0]  # left neighbour, else right
+    assert out[1].tolist() == [0.0] * 6  # no valid pixel in the row
+
+
+def test_valid_mask_morphology_drops_specks_and_fills_holes():
+    from dms_ray.depth.backbones.pasmnet_attention import clean_valid_mask
+
+    valid = torch.ones(1, 1, 24, 24, dtype=torch.bool)
+    valid[0, 0, 2, 2] = False  # an invalid speck (< 20 px): removed
+    valid[0, 0, 10:20, 10:20] = False  # an invalid block (100 px): kept ...
+    valid[0, 0, 14, 14] = True  # ... with a one-pixel valid hole: filled
+    out = clean_valid_mask(valid)[0, 0]
+    assert out[2, 2] == 1 and out[14, 14] == 0
+    assert out[10:20, 10:20].sum() == 0 and out[:, :8].sum() == 24 * 8
 
 
 def test_corr_pyramid_lookup_matches_direct_dot_products():
@@ -397,3 +421,113 @@ def test_validate_output_rejects_broken_dicts():
         validate_output(disp_output(d), 32, 32)
     with pytest.raises(BackboneOutputError, match="non-finite"):
         validate_output(disp_output(d * float("nan")), 32, 64)
+
+
+# ---------------------------------------------------------------------------------------------
+# default (full, published) builds and presets
+# ---------------------------------------------------------------------------------------------
+
+#: Parameter counts (millions) of the default builds: published size +- ~10 %.
+PARAM_RANGES = {"cfnet": (20.0, 25.0), "gwcnet": (6.2, 7.6), "igev_stereo": (11.3, 13.9),
+                "monodepth2": (13.0, 15.6), "pasmnet": (7.0, 8.6), "raft_stereo": (10.0, 12.2),
+                "stereonet": (0.3, 0.7)}
+
+
+@pytest.mark.parametrize("name", sorted(PARAM_RANGES))
+def test_default_build_has_the_published_size_and_answers_at_64x128(name):
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        net = build_backbone(name)
+    params = sum(p.numel() for p in net.parameters()) / 1e6
+    lo, hi = PARAM_RANGES[name]
+    assert lo <= params <= hi, f"{name}: {params:.2f} M parameters"
+    image = torch.rand(1, 3, H, W, generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        out = run_backbone(net.eval(), image, torch.roll(image, -5, dims=3))
+    validate_output(out, H, W, 192, name)
+
+
+def test_presets_tiny_and_realtime():
+    from dms_ray.depth.backbones import list_presets, preset_kwargs
+
+    for name in EXPECTED:
+        assert "tiny" in list_presets(name) and preset_kwargs(name, "tiny") == tiny_kwargs(name)
+    net = build_backbone("raft_stereo", preset="tiny", max_disp=16)  # kwargs override
+    assert net.max_disp == 16 and net.width == tiny_kwargs("raft_stereo")["width"]
+    rt = build_backbone("raft_stereo", preset="realtime", width=8)
+    assert rt.shared_backbone and rt.slow_fast and rt.n_gru_layers == 2 and rt.factor == 8
+    assert rt.test_iters == 7 and not hasattr(rt, "fnet")
+    left, right, _ = shifted_pair(torch.Generator().manual_seed(8), batch=1)
+    validate_output(rt(left, right, iters=2), H, W, 192, "raft_stereo")
+    with pytest.raises(BackboneError, match="no preset 'fast'.*realtime"):
+        build_backbone("raft_stereo", preset="fast")
+    with pytest.raises(PluginError, match="presets exist only"):
+        build_backbone("os.path:join", preset="tiny")
+
+
+def test_iteration_counts_and_deep_supervision_outputs():
+    left, right, _ = shifted_pair(torch.Generator().manual_seed(9), batch=1)
+    raft = make_net("raft_stereo", iters=4, test_iters=2)
+    assert len(raft(left, right)["disp_iters"]) == 4
+    assert len(raft.eval()(left, right)["disp_iters"]) == 1  # eval: only the last iterate
+    igev = make_net("igev_stereo", iters=3)
+    out = igev(left, right)
+    assert len(out["disp_iters"]) == 4  # initial disparity + 3 iterates
+    assert len(igev.eval()(left, right, iters=5)["disp_iters"]) == 1
+    cfnet = make_net("cfnet")
+    out = cfnet(left, right)
+    assert len(out["disp_iters"]) == 9 and [d.shape[3] for d in out["disp_scales"]] == \
+        [W, W // 4, W // 8]
+    assert len(cfnet.eval()(left, right)["disp_iters"]) == 1
+    pasm = make_net("pasmnet")
+    out = pasm(left, right)
+    assert [d.shape[3] for d in out["disp_scales"]] == [W, W // 4, W // 8, W // 16]
+    assert set(out["pam"]) == {"att", "att_cycle", "valid"}
+    att_r2l, att_l2r = out["pam"]["att"][-1]  # 1/4: rows sum to 1, x' in (x - D/4, x]
+    torch.testing.assert_close(att_r2l.sum(-1), torch.ones_like(att_r2l.sum(-1)))
+    assert float(att_r2l.detach().triu(1).abs().max()) == 0
+    assert float(att_l2r.detach().tril(-1).abs().max()) == 0
+    assert "pam" not in pasm.eval()(left, right)
+
+
+# ---------------------------------------------------------------------------------------------
+# known answers of the newer networks' pieces
+# ---------------------------------------------------------------------------------------------
+
+
+def test_cfnet_sampled_volume_pairs_x_with_x_minus_d():
+    from dms_ray.depth.backbones.cfnet_parts import disparity_samples, search_range, warp_samples
+
+    right = torch.arange(8.0).view(1, 1, 1, 8)
+    samples = torch.tensor([0.0, 1.5, 3.0]).view(1, 3, 1, 1).expand(1, 3, 1, 8)
+    warped = warp_samples(right, samples)[0, 0, :, 0]  # [N, w]: right(x - d), 0 outside
+    assert warped[0].tolist() == list(range(8))
+    assert warped[1].tolist() == [0, 0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5]
+    assert warped[2].tolist() == [0, 0, 0, 0, 1, 2, 3, 4]
+    s = disparity_samples(torch.full((1, 1, 1, 1), 2.0), torch.full((1, 1, 1, 1), 8.0), 2)
+    assert s.flatten().tolist() == [2.0, 4.0, 6.0, 8.0]
+    # a confident coarse estimate (sigma 0) is widened to the minimum width, then clamped
+    zero = torch.zeros(1)
+    lo, hi = search_range(torch.full((1, 1, 2, 2), 1.0), torch.zeros(1, 1, 2, 2), zero, zero,
+                          (4, 4), 6.0, 10.0)
+    assert torch.all(lo == 0) and torch.all(hi == 5)  # 2 -/+ 3, clamped at 0
+
+
+def test_igev_context_upsample_keeps_a_constant_field():
+    from dms_ray.depth.backbones.igev_stereo import context_upsample
+
+    weights = torch.softmax(torch.randn(1, 9, 12, 16, generator=torch.Generator().manual_seed(3)),
+                            1)
+    up = context_upsample(torch.full((1, 1, 3, 4), 6.0), weights)
+    assert up.shape == (1, 1, 12, 16)
+    torch.testing.assert_close(up[..., 4:8, 4:12], torch.full((1, 1, 4, 8), 6.0))
+
+
+def test_mobilenet_pyramid_scales():
+    from dms_ray.depth.backbones.mobilenet import MobileNetV2Pyramid
+
+    net = MobileNetV2Pyramid(1.0)
+    feats = net(torch.rand(1, 3, 64, 128))
+    assert [tuple(f.shape[1:]) for f in feats] == [(48, 16, 32), (64, 8, 16), (192, 4, 8),
+                                                   (160, 2, 4)]
+    assert net.channels == (48, 64, 192, 160)

@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import pytest
 
@@ -107,4 +107,54 @@ def test_replace_with_dotted_keys():
 
 
 def test_parse_overrides_nested():
-    assert parse_overrides(["a.b.c=1", "a.d=x"]) == {"a": {"b": {"c": 1}, "d": "x"}}
+    assert parse_overrides(["a.b.c=1", "a.d=x"]) == {"a": {"b": {"c": "1"}, "d": "x"}}
+
+
+@dataclass(frozen=True)
+class Typed:
+    mode: Literal["auto", "no", "fp16"] = "auto"
+    name: str = "n"
+    flag: bool = False
+    label: str | None = "x"
+    count: int = 1
+    sizes: tuple[int, ...] = (1,)
+
+
+def test_override_values_are_typed_by_their_field():
+    # YAML 1.1 would read no/on/1e3/007 as False/True/1000/7; the field decides instead
+    cfg = load_config(Typed, None, ["mode=no", "name=on", "flag=yes", "label=null", "count=7",
+                                    "sizes=2,3"])
+    assert (cfg.mode, cfg.name, cfg.flag, cfg.label, cfg.count, cfg.sizes) == ("no", "on", True, None,
+                                                                               7, (2, 3))
+    assert load_config(Typed, None, ["name='null'", "label=none2", "sizes=[4, 5]"]) == Typed(
+        name="null", label="none2", sizes=(4, 5))
+    with pytest.raises(ConfigError, match="flag"):
+        load_config(Typed, None, ["flag=maybe"])
+    with pytest.raises(ConfigError, match="mode"):
+        load_config(Typed, None, ["mode=bf16"])
+
+
+@dataclass(frozen=True)
+class Section:
+    a: int = 1
+    b: str = "class default"
+
+
+@dataclass(frozen=True)
+class WithSection:
+    sec: Section = field(default_factory=lambda: Section(b="job default"))
+
+
+def test_a_section_given_in_part_starts_from_the_fields_default():
+    assert load_config(WithSection, None, ["sec.a=2"]).sec == Section(2, "job default")
+
+
+@dataclass(frozen=True)
+class Free:
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def test_untyped_sections_read_override_values_as_yaml():
+    cfg = load_config(Free, None, ["extra.train.lr=1e-3", "extra.name=x", "extra.use=[r, c]"])
+    assert cfg.extra == {"train": {"lr": 1e-3}, "name": "x", "use": ["r", "c"]}
+    assert "lr: 0.001" in dump_yaml(cfg)  # plain values, not override wrappers

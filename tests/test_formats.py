@@ -10,19 +10,15 @@ import cv2
 import numpy as np
 import pytest
 
-from dms_ray.data.formats import (
-    FormatError,
+from dms_ray.data.disparity_io import (
     read_disparity,
-    read_image,
-    read_mask,
     read_pfm_array,
     write_disparity_kitti,
     write_disparity_sintel,
-    write_image,
-    write_mask,
     write_npy,
     write_pfm,
 )
+from dms_ray.data.formats import FormatError, read_image, read_mask, write_image, write_mask
 
 
 def _rgb(h: int = 6, w: int = 5, seed: int = 0) -> np.ndarray:

@@ -11,8 +11,10 @@ import pytest
 
 from dms_ray.config import load_config
 from dms_ray.data.shards import STEREO_SCHEMA, encode_sample, read_table
-from dms_ray.data.synthetic import SceneConfig, render_scene, to_stereo_sample
-from dms_ray.generate import GenerateConfig, run_generate
+from dms_ray.data.synthetic import SceneConfig, render_scene
+from dms_ray.data.synthetic_set import to_stereo_sample
+from dms_ray.distributed.generate import run_generate
+from dms_ray.generator.plan import GenerateConfig
 
 pytestmark = pytest.mark.ray
 
@@ -127,3 +129,74 @@ def test_dataset_folder_input_records_a_zero_byte_file(ray_cluster, tmp_path, sm
     errors = read_table(out / "errors").to_pylist()
     assert len(errors) == 1 and "f1.png" in errors[0]["message"] and "empty file" in errors[0]["message"]
     assert sorted(read_table(out / "views")["view"].to_pylist()) == ["c", "c"]
+
+
+# Pixel hashes of a small run of the bundled generator (3 samples of the bundled sample set,
+# ll / c / rr, 3 DDIM steps, seed 0): a refactor of the job must not change a single pixel.
+PINNED = {
+    "synthetic/0/000009|c": "6b875d8c7e17c286", "synthetic/0/000009|ll": "c8a7e04062c986a9",
+    "synthetic/0/000009|rr": "1c2dafa123798631", "synthetic/0/000019|c": "d8ea77988b4e0b2d",
+    "synthetic/0/000019|ll": "3841a2776e6762a7", "synthetic/0/000019|rr": "2c68ea3842c22b2b",
+    "synthetic/0/000029|c": "d4eaa33da20e74c2", "synthetic/0/000029|ll": "32570dfe019bda69",
+    "synthetic/0/000029|rr": "7d7426e1ee6c2182",
+}
+
+
+def test_bundled_generator_output_is_pinned(ray_cluster, tmp_path):
+    import hashlib
+
+    from dms_ray.data.codec import decode_png
+
+    cfg = load_config(GenerateConfig, None, [
+        "input=default", f"output={tmp_path / 'out'}", "views=ll,c,rr", "steps=3", "limit=3",
+        "pictures=0", "batch_size=2", "tracking.enabled=no"])
+    run_generate(cfg, progress=False)
+    got = {f"{r['sample_id']}|{r['view']}": hashlib.sha256(decode_png(r["image"]).tobytes()).hexdigest()[:16]
+           for r in read_table(tmp_path / "out" / "views").to_pylist()}
+    assert got == PINNED
+
+
+@pytest.fixture
+def tiny_views_disk(tmp_path):
+    """``OUTPUT/views`` on a 160 KiB tmpfs: the disk fills after a few one-sample parts."""
+    import subprocess
+
+    views = tmp_path / "out" / "views"
+    views.mkdir(parents=True)
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(views)],
+                           capture_output=True, text=True)
+    if mount.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {mount.stderr.strip()}")
+    yield views
+    subprocess.run(["umount", str(views)], check=False)
+
+
+def test_disk_full_becomes_error_rows_and_the_summary_still_adds_up(ray_cluster, tmp_path, small_model,
+                                                                    tiny_views_disk):
+    folder = tmp_path / "shards"
+    folder.mkdir()
+    rows = [{k: r[k] for k in STEREO_SCHEMA.names} for r in _rows(10, 48, 96)]
+    pq.write_table(pa.Table.from_pylist(rows, schema=STEREO_SCHEMA), folder / "part-0.parquet")
+    out = tmp_path / "out"
+    s = run_generate(_cfg(folder, out, small_model, pictures=0, batch_size=1), progress=False)
+    assert s.failed > 0 and s.written > 0 and s.written + s.failed == s.inputs == 10
+    assert not list(tiny_views_disk.glob(".*")), "a failed write left its temporary file"
+    on_disk = read_table(out / "views", columns=["sample_id", "view"])
+    assert on_disk.num_rows == s.views == 3 * s.written
+    errors = read_table(out / "errors").to_pylist()
+    assert len(errors) == s.failed and {e["stage"] for e in errors} == {"write"}
+    assert all("No space left" in e["message"] for e in errors)
+    assert json.loads((out / "summary.json").read_text())["failed"] == s.failed
+
+
+def test_a_picture_that_cannot_be_written_is_listed_and_the_views_stay(ray_cluster, shards, tmp_path,
+                                                                      small_model):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "pictures").write_text("a file where the pictures folder should be")
+    s = run_generate(_cfg(shards, out, small_model, pictures=5), progress=False)
+    assert (s.written, s.failed) == (2, 3)  # the three bad inputs of the fixture, nothing else
+    errors = read_table(out / "errors").to_pylist()
+    pictures = [e for e in errors if e["stage"] == "pictures"]
+    assert len(pictures) == 2 and all("pictures" in e["message"] for e in pictures)
+    assert read_table(out / "views").num_rows == 6

@@ -23,7 +23,7 @@ def test_bundled_tiny_loads_in_fp32():
 
 def test_bundled_tiny_views_beat_copying_the_source():
     """Held-out synthetic scenes (never trained on): every view beats copying its source view
-    in both PSNR and SSIM (issue 3's requirement)."""
+    in both PSNR and SSIM."""
     gen = DMSGenerator(load("tiny"), max_batch=32)
     views = ("r_hat", "l_hat", "ll", "rr", "c")
     m, outs = evaluate_views(gen, held_out_synthetic(6), views, steps=20, seed=0,

@@ -18,7 +18,8 @@ from dms_ray.generator.model import (
     load_sd,
     widen_conv_in,
 )
-from dms_ray.generator.tiny import PixelUnshuffleVAE, build_tiny, byte_level_clip_tokenizer
+from dms_ray.generator.tiny import build_tiny, byte_level_clip_tokenizer
+from dms_ray.generator.tiny_vae import PixelUnshuffleVAE
 
 
 def small_unet(in_channels: int = 4, cross_dim: int = 32) -> UNet2DConditionModel:

@@ -7,9 +7,10 @@ from pathlib import Path
 import pytest
 
 from dms_ray.config import load_config
-from dms_ray.data.synthetic import write_synthetic_shards
+from dms_ray.data.synthetic_set import write_synthetic_shards
+from dms_ray.distributed.train_generator import run_ray
+from dms_ray.generator.checkpoints import read_global_step
 from dms_ray.generator.config import GeneratorJobConfig
-from dms_ray.train_generator import read_global_step, run_ray
 
 
 @pytest.mark.ray

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from dms_ray.data.padding import pad_to_multiple
 from dms_ray.generator.sampler import (
     DMSGenerator,
     SamplerInputError,
     StereoInput,
     item_seed,
-    pad_to_multiple,
 )
 from dms_ray.generator.tiny import build_tiny
 from dms_ray.views import STANDARD, ViewSpec, get_view
@@ -72,7 +72,8 @@ def test_item_seed_is_stable_and_distinct():
 
 def test_pad_to_multiple_and_crop_back():
     x = torch.arange(2 * 3 * 5 * 7, dtype=torch.float32).reshape(2, 3, 5, 7)
-    p, (h, w) = pad_to_multiple(x, 4)
+    p, pad = pad_to_multiple(x, 4)
+    h, w = pad.height, pad.width
     assert p.shape == (2, 3, 8, 8) and (h, w) == (5, 7)
     assert torch.equal(p[..., :h, :w], x) and torch.equal(p[..., 7, :7], x[..., 4, :])
 

@@ -9,27 +9,21 @@ import pytest
 import torch
 
 from dms_ray.config import ConfigError, load_config
-from dms_ray.data.synthetic import write_synthetic_shards
+from dms_ray.data.synthetic_set import write_synthetic_shards
+from dms_ray.generator.batches import augment_batch, mirror_swap, random_crop_pair
+from dms_ray.generator.checkpoints import read_global_step
 from dms_ray.generator.config import GeneratorJobConfig
+from dms_ray.generator.data import TrainDataError, shard_files
+from dms_ray.generator.loop import prepare, run_local
 from dms_ray.generator.model import load
 from dms_ray.generator.tiny import build_tiny
 from dms_ray.generator.training import (
     EMA,
     StepSettings,
-    augment_batch,
     both_directions,
     diffusion_target,
     make_train_state,
-    mirror_swap,
-    random_crop_pair,
     train_step,
-)
-from dms_ray.train_generator import (
-    TrainDataError,
-    prepare,
-    read_global_step,
-    run_local,
-    shard_files,
 )
 
 
@@ -193,7 +187,8 @@ def test_effective_batch_is_checked():
 
 
 def test_resume_picks_the_newest_checkpoint_of_either_backend(tmp_path):
-    from dms_ray.train_generator import LocalContext, latest_of
+    from dms_ray.generator.checkpoints import latest_of
+    from dms_ray.generator.loop import LocalContext
 
     cfg = job_config(tmp_path / "s", tmp_path / "out")
     for sub, step in (("local/tiny/checkpoint_00000002", 2), ("ray/tiny/checkpoint_2026-x", 5),

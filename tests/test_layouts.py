@@ -8,15 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dms_ray.data.formats import (
-    FormatError,
-    write_disparity_kitti,
-    write_disparity_sintel,
-    write_image,
-    write_mask,
-    write_npy,
-    write_pfm,
-)
+from dms_ray.data.disparity_io import write_disparity_kitti, write_disparity_sintel, write_npy, write_pfm
+from dms_ray.data.formats import FormatError, write_image, write_mask
 from dms_ray.data.layouts import (
     LAYOUTS,
     LayoutError,
@@ -313,6 +306,84 @@ def test_missing_right_image(tmp_path: Path) -> None:
     ref = open_layout("generic", tmp_path).list_refs()[3]
     with pytest.raises(FormatError, match=r"right/d\.png: no such file"):
         load_ref(ref)
+
+
+def test_right_image_without_left_is_reported(tmp_path: Path, caplog) -> None:
+    """A right image with no left partner is a logged warning naming the file and a bad sample
+    (listed last, with the expected left path) that make_shards writes to errors.csv."""
+    import csv
+    import logging
+
+    from dms_ray.data.make_shards import MakeShardsConfig, make_shards
+
+    make_generic(tmp_path)
+    write_image(tmp_path / "right" / "e.jpg", img(20))
+    with caplog.at_level(logging.WARNING, logger="dms_ray.data.layouts"):
+        refs = open_layout("generic", tmp_path).list_refs()
+    assert [r.sample_id for r in refs] == ["generic/a", "generic/b", "generic/c", "generic/d",
+                                          "generic/e"]  # the pairs keep their order
+    assert "1 right image(s) in" in caplog.text and str(tmp_path / "right") in caplog.text
+    assert ": e (listed as bad samples)" in caplog.text
+    orphan = refs[-1]
+    assert orphan.left == str(tmp_path / "left" / "e.jpg")
+    with pytest.raises(SampleError, match=r"generic/e: no left image for the right image "
+                       r".*right/e\.jpg \(expected .*left/e\.jpg\)"):
+        load_ref(orphan)
+    report = make_shards(MakeShardsConfig(dataset="generic", root=str(tmp_path),
+                                          output=str(tmp_path / "shards"), progress=False))
+    assert (report.num_listed, report.num_written) == (5, 4)
+    with open(report.errors_csv, newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[1][0] == "generic/e" and "no left image" in rows[1][1] and "right/e.jpg" in rows[1][1]
+    # a split file selects names: a right image outside it is no sample and no warning
+    (tmp_path / "names.txt").write_text("a\n")
+    caplog.clear()
+    assert [r.sample_id for r in open_layout("generic", tmp_path, "names.txt").list_refs()] == [
+        "generic/a"]
+    assert "no left image" not in caplog.text
+
+
+def test_orphan_right_images_in_the_other_name_matched_layouts(tmp_path: Path, caplog) -> None:
+    import logging
+
+    kitti = tmp_path / "kitti"
+    make_kitti(kitti, "image_2", "image_3", ["disp_occ_0"], [0])
+    write_image(kitti / "training" / "image_3" / "000005_10.png", img(1))
+    raw = tmp_path / "raw"
+    make_raw(raw)
+    write_image(raw / "2011_09_26" / "2011_09_26_drive_0002_sync" / "image_03" / "data" /
+                "0000000007.jpg", img(2))
+    ft = tmp_path / "ft" / "frames_finalpass" / "TRAIN" / "A" / "0000"
+    write_image(ft / "left" / "0006.png", img(3))
+    write_image(ft / "right" / "0006.png", img(4))
+    write_image(ft / "right" / "0009.png", img(5))
+    sintel = tmp_path / "sintel" / "training"
+    write_image(sintel / "final_left" / "alley_1" / "frame_0001.png", img(6))
+    write_image(sintel / "final_right" / "alley_1" / "frame_0001.png", img(7))
+    write_image(sintel / "final_right" / "alley_1" / "frame_0002.png", img(8))
+    write_image(sintel / "final_right" / "cave_2" / "frame_0001.png", img(9))  # no left scene
+    cases = {
+        ("kitti2015", kitti): ["kitti2015/training/000005_10"],
+        ("kitti_raw", raw): ["kitti_raw/2011_09_26/2011_09_26_drive_0002_sync/0000000007"],
+        ("flyingthings3d", tmp_path / "ft"): ["flyingthings3d/TRAIN/A/0000/0009"],
+        ("sintel", tmp_path / "sintel"): ["sintel/final/alley_1/frame_0002",
+                                          "sintel/final/cave_2/frame_0001"],
+    }
+    for (name, root), orphans in cases.items():
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="dms_ray.data.layouts"):
+            refs = open_layout(name, root).list_refs()
+        bad = {}
+        for r in refs:
+            try:
+                load_ref(r)
+            except SampleError as exc:
+                bad[r.sample_id] = str(exc)
+        assert sorted(bad) == orphans, name
+        assert all("no left image" in m for m in bad.values()), name
+        assert "have no left image" in caplog.text, name
+        for sid in orphans:
+            assert sid.rsplit("/", 1)[-1] in caplog.text, (name, sid)
 
 
 def test_open_layout_errors(tmp_path: Path) -> None:

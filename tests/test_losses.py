@@ -28,7 +28,7 @@ def _texture(seed: int, shape: tuple[int, ...] = (1, 3, H, W)) -> torch.Tensor:
 
 
 def _smooth_scene(d_px: float, position: float, h: int = H, w: int = W) -> torch.Tensor:
-    """Analytic texture seen from ``position``: view(u) = f(u + s·d) (DESIGN.md convention)."""
+    """Analytic texture seen from ``position``: view(u) = f(u + s·d) (docs/DESIGN.md convention)."""
     u = torch.arange(w, dtype=torch.float64).view(1, 1, 1, w) + position * d_px
     y = torch.arange(h, dtype=torch.float64).view(1, 1, h, 1)
     periods = ((19, 3), (29, 5), (37, 2))

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dms_ray.data.formats import write_image, write_pfm
+from dms_ray.data.disparity_io import write_pfm
+from dms_ray.data.formats import write_image
 from dms_ray.data.layouts import LayoutError
 from dms_ray.data.make_shards import MakeShardsConfig, make_shards
 from dms_ray.data.shards import ShardError, part_files, read_stereo_shards

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from dms_ray.baselines import fill_from_background, forward_warp, sgm_disparities, splat
-from dms_ray.data.synthetic import SceneConfig, disparity_in_view, render_scene
+from dms_ray.data.synthetic import SceneConfig, render_scene
+from dms_ray.data.synthetic_render import disparity_in_view
 from dms_ray.reproduce import (
     EVAL_VIEWS,
     EXPERIMENT,

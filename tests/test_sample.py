@@ -12,7 +12,8 @@ from dms_ray.data.sample import (
     resize_disparity,
     sample_dataset,
 )
-from dms_ray.data.synthetic import SceneConfig, render_scene, split_for_index
+from dms_ray.data.synthetic import SceneConfig, render_scene
+from dms_ray.data.synthetic_set import split_for_index
 
 pytest.importorskip("skimage")
 

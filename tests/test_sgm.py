@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from dms_ray.data.synthetic import SceneConfig, masks_for, render_scene, split_for_index
+from dms_ray.data.synthetic import SceneConfig, masks_for, render_scene
+from dms_ray.data.synthetic_set import split_for_index
 from dms_ray.depth.metrics import stereo_metrics
-from dms_ray.depth.sgm import (
+from dms_ray.depth.sgm import fill_holes_rowwise, sgm
+from dms_ray.depth.sgm_cost import (
     SGMInputError,
     census_transform,
-    fill_holes_rowwise,
     matching_cost_volume,
     popcount64,
-    sgm,
     view_cost_volumes,
     visibility_from_disparity,
     visible_mean_cost,

@@ -10,9 +10,10 @@ import pytest
 
 from dms_ray.config import load_config, replace
 from dms_ray.data.shards import read_table
-from dms_ray.data.synthetic import write_synthetic_shards
+from dms_ray.data.synthetic_set import write_synthetic_shards
 from dms_ray.data.views_io import MissingViewError, write_oracle_views
 from dms_ray.sweep import (
+    ATTEMPTS_FILE,
     BestCheckpoint,
     MlflowTrainCallback,
     SpaceConfig,
@@ -47,6 +48,10 @@ def shards(tmp_path_factory) -> Path:
 
 def debug_cfg(tmp_path: Path, *overrides: str) -> SweepConfig:
     return load_config(SweepConfig, CONF / "debug.yaml", [f"output={tmp_path / 'out'}", *overrides])
+
+
+def with_uri(cfg: SweepConfig, uri: str) -> SweepConfig:
+    return replace(cfg, **{"tracking.tracking_uri": uri})
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,8 +139,8 @@ def test_trial_settings_resolve_the_depth_config_and_params(tmp_path):
 
 
 def test_resources_and_concurrency():
+    from dms_ray.depth.config import ScalingConfig
     from dms_ray.sweep import ResourcesConfig
-    from dms_ray.train_depth import ScalingConfig
 
     res = ResourcesConfig()
     req, cpus, gpus = trial_footprint("inprocess", res, ScalingConfig(), False)
@@ -189,7 +194,7 @@ def test_missing_view_is_reported_before_any_trial(shards, tmp_path, mlflow_uri)
     folder = write_oracle_views(shards, tmp_path / "gen" / "views", ("ll", "rr"))
     cfg = debug_cfg(tmp_path, f"data.path={shards}", f"data.views={folder}")
     with pytest.raises(MissingViewError) as err:
-        run_sweep(cfg, tracking_uri=mlflow_uri)
+        run_sweep(with_uri(cfg, mlflow_uri))
     msg = str(err.value)
     assert str(folder) in msg and "c (s=0.5)" in msg and "--generate-missing" in msg
     assert not list((tmp_path / "out").glob("debug_*"))  # no trial, no Tune folder
@@ -202,6 +207,50 @@ def test_missing_view_is_reported_before_any_trial(shards, tmp_path, mlflow_uri)
     assert main(["--config", str(CONF / "debug.yaml"), "--tracking-uri", mlflow_uri,
                  "--output", str(tmp_path / "out"), f"data.path={shards}",
                  f"data.views={folder}"]) == 2
+
+
+def test_sweep_tracking_is_the_shared_tracking_config(tmp_path):
+    from dms_ray.config import ConfigError
+    from dms_ray.tracking import TrackingConfig
+
+    cfg = SweepConfig()
+    assert isinstance(cfg.tracking, TrackingConfig) and cfg.tracking.experiment == "dms-sweep"
+    assert debug_cfg(tmp_path).tracking.experiment == "dms-sweep-debug"
+    with pytest.raises(ConfigError, match="tracking.enabled=false"):
+        debug_cfg(tmp_path, "tracking.enabled=false")
+
+
+def test_job_flags_and_exit_status(tmp_path, monkeypatch, capsys):
+    """--tracking-uri / --output set config keys; any failed trial makes the exit status 1 and
+    is named on stderr; only finished (or early-stopped) trials give 0."""
+    import jobs.sweep as job
+    from dms_ray.sweep import SweepResult, TrialOutcome
+
+    seen = {}
+    outcomes: list[TrialOutcome] = []
+
+    def fake_run(cfg, generate_missing=False, compare=None):
+        seen.update(cfg=cfg, generate_missing=generate_missing, compare=compare)
+        return SweepResult("debug", "dms-sweep-debug", "sqlite:///x.db", "p", str(tmp_path),
+                           list(outcomes), 1.0)
+
+    monkeypatch.setattr(job, "run_sweep", fake_run)
+    outcomes[:] = [TrialOutcome("t1", "stereonet", "r", "finished"),
+                   TrialOutcome("t2", "stereonet", "r+c", "early_stopped")]
+    argv = ["--tracking-uri", "sqlite:////abs/m.db", "--output", str(tmp_path / "o"),
+            "--generate-missing", "--no-compare", "space.backbone=[stereonet]"]
+    assert job.main(argv) == 0
+    cfg = seen["cfg"]
+    assert cfg.tracking.tracking_uri == "sqlite:////abs/m.db" and cfg.output == str(tmp_path / "o")
+    assert cfg.space.backbone == ("stereonet",)
+    assert seen["generate_missing"] is True and seen["compare"] is False
+    assert job.main([]) == 0 and seen["compare"] is None  # the config's compare decides
+    outcomes.append(TrialOutcome("t3", "no_such_pkg.mod:make", "r", "failed", error="ImportError"))
+    capsys.readouterr()
+    assert job.main([]) == 1
+    out, err = capsys.readouterr()
+    assert "failed trials:" in out and "t3 no_such_pkg.mod:make r: ImportError" in out
+    assert "sweep: 1 trial(s) failed: t3 (no_such_pkg.mod:make r)" in err
 
 
 # --------------------------------------------------------------------------------------------
@@ -261,15 +310,17 @@ def test_debug_sweep_runs_records_failures_and_compares(tmp_path, ray_cluster, m
 
     cfg = debug_cfg(tmp_path, "space.backbone=[stereonet, 'no_such_module:build']",
                     "data.synthetic.num=8", "depth.train.max_steps=4", "depth.train.eval_every=2")
-    result = run_sweep(cfg, tracking_uri=mlflow_uri)
-    # 2 backbones x 2 rows; the plug-in that cannot be imported fails (retried once) in 2 trials
+    result = run_sweep(with_uri(cfg, mlflow_uri))
+    # 2 backbones x 2 rows; the plug-in that cannot be imported fails in 2 trials, not retried
     assert len(result.trials) == 4
     assert sorted((t.backbone, t.label) for t in result.finished) == [
         ("stereonet", "r"), ("stereonet", "r+ll+rr+c")]
     assert len(result.failures) == 2
     for t in result.failures:
         assert t.backbone == "no_such_module:build" and "no_such_module" in t.error
-        assert t.retries == 1
+        assert t.retries == 0
+        assert len((Path(result.output) / "trials" / t.trial_id / ATTEMPTS_FILE).read_text()
+                   .splitlines()) == 1
     report = result.report()
     assert "failed trials:" in report and "no_such_module" in report
     assert f"mlflow ui --backend-store-uri {mlflow_uri}" in report
@@ -328,7 +379,7 @@ def test_generate_missing_runs_the_pipeline_once_for_the_missing_view(shards, tm
     cfg = debug_cfg(tmp_path, f"data.path={shards}", f"data.views={folder}",
                     "space.backbone=[stereonet]", "space.views=[[r, c], [r, ll, c]]",
                     "generate.steps=1", "depth.train.max_steps=2", "depth.train.eval_every=2")
-    result = run_sweep(cfg, tracking_uri=mlflow_uri, generate_missing=True, compare=False)
+    result = run_sweep(with_uri(cfg, mlflow_uri), generate_missing=True, compare=False)
     views = read_table(folder, columns=["view", "generator"])
     names = views.column("view").to_pylist()
     assert views.num_rows == before + 8  # c for the 8 samples, nothing else regenerated
@@ -355,7 +406,7 @@ def test_asha_stops_weak_trials_early_and_closes_their_runs(tmp_path, ray_cluste
     cfg = debug_cfg(tmp_path, "scheduler.asha=true", "scheduler.reduction_factor=2",
                     "scheduler.metric=lr", "space.backbone=[stereonet]", "space.views=[[r]]",
                     "space.lr=[1.0e-4, 1.0e-3, 1.0e-2]", "data.synthetic.num=8")
-    result = run_sweep(cfg, tracking_uri=mlflow_uri)
+    result = run_sweep(with_uri(cfg, mlflow_uri))
     status = {t.label: t.status for t in result.trials}
     assert status == {"r lr=0.0001": "finished", "r lr=0.001": "early_stopped",
                       "r lr=0.01": "early_stopped"}
@@ -383,7 +434,7 @@ def test_torchtrainer_trials_report_through_tune(tmp_path, ray_cluster, mlflow_u
                     "data.synthetic.num=8", "depth.scaling.workers=2",
                     "depth.scaling.cpus_per_worker=0.5", "resources.reserve_cpus=0.5",
                     "depth.train.max_steps=4", "depth.train.eval_every=2")
-    result = run_sweep(cfg, tracking_uri=mlflow_uri, compare=False)
+    result = run_sweep(with_uri(cfg, mlflow_uri), compare=False)
     assert [t.status for t in result.trials] == ["finished"]
     client = mlflow.MlflowClient(mlflow_uri)
     run = client.get_run(result.trials[0].run_id)
@@ -391,3 +442,37 @@ def test_torchtrainer_trials_report_through_tune(tmp_path, ray_cluster, mlflow_u
     assert [m.step for m in client.get_metric_history(run.info.run_id, "epe_all")] == [2, 4]
     assert {a.path for a in client.list_artifacts(run.info.run_id, "checkpoint")} >= {
         "checkpoint/state.pt", "checkpoint/best.json"}
+
+
+@pytest.mark.ray
+@pytest.mark.faults
+def test_missing_plugin_fails_once_without_retries_and_the_job_exits_1(tmp_path, ray_cluster,
+                                                                        mlflow_uri, capsys):
+    """A backbone plug-in that cannot be imported fails the same way on every attempt: its trial
+    ends failed on the first attempt although ``max_failures`` allows 2 retries, the good trial
+    finishes, the job lists the failure and exits 1."""
+    import mlflow
+
+    from jobs.sweep import main
+
+    out = tmp_path / "out"
+    code = main(["--config", str(CONF / "debug.yaml"), "--tracking-uri", mlflow_uri,
+                 "--output", str(out), "--no-compare", "max_failures=2",
+                 "space.backbone=[stereonet, 'no_such_pkg.mod:make']", "space.views=[[r]]",
+                 "data.synthetic.num=8"])  # debug.yaml: 6 steps, tiny backbones
+    stdout, stderr = capsys.readouterr()
+    assert code == 1, stdout + stderr
+    (run_dir,) = out.glob("debug_*")
+    trials = {t["backbone"]: t for t in json.loads((run_dir / "summary.json").read_text())["trials"]}
+    assert trials["stereonet"]["status"] == "finished"
+    bad = trials["no_such_pkg.mod:make"]
+    assert bad["status"] == "failed" and bad["retries"] == 0
+    assert "no_such_pkg" in bad["error"] and "cannot import" in bad["error"]
+    for t in trials.values():  # one line per attempt
+        attempts = (run_dir / "trials" / t["trial_id"] / ATTEMPTS_FILE).read_text().splitlines()
+        assert len(attempts) == 1, (t["backbone"], attempts)
+    assert "failed trials:" in stdout and f"{bad['trial_id']} no_such_pkg.mod:make r" in stdout
+    assert f"sweep: 1 trial(s) failed: {bad['trial_id']} (no_such_pkg.mod:make r)" in stderr
+    run = mlflow.MlflowClient(mlflow_uri).get_run(bad["run_id"])
+    assert run.info.status == "FAILED" and run.data.tags["sweep.status"] == "failed"
+    assert "no_such_pkg" in run.data.tags["sweep.error"]

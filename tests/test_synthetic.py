@@ -1,4 +1,4 @@
-"""Synthetic multi-baseline scenes: geometry against the DESIGN.md convention, determinism, shards."""
+"""Synthetic multi-baseline scenes: geometry against the docs/DESIGN.md convention, determinism, shards."""
 
 from __future__ import annotations
 
@@ -8,21 +8,15 @@ import numpy as np
 import pytest
 
 from dms_ray.data.shards import SYNTHETIC_VIEW_COLUMNS, ShardError, read_stereo_shards
-from dms_ray.data.synthetic import (
-    VIEW_POSITIONS,
-    SceneConfig,
-    SceneConfigError,
+from dms_ray.data.synthetic import VIEW_POSITIONS, SceneConfig, SceneConfigError, masks_for, render_scene
+from dms_ray.data.synthetic_render import (
     blended_pixels,
-    contact_sheet,
     disparity_in_view,
     layer_ids,
-    masks_for,
-    render_scene,
     render_view,
     render_view_float,
-    split_for_index,
-    write_synthetic_shards,
 )
+from dms_ray.data.synthetic_set import contact_sheet, split_for_index, write_synthetic_shards
 
 EXACT_CFG = SceneConfig(height=48, width=96, antialias=False, disp_quantum_px=6.0,
                         num_shapes=(4, 6), max_disp_frac=0.2, bg_disp_frac=(0.05, 0.07))

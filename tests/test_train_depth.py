@@ -11,29 +11,16 @@ import torch
 
 from dms_ray.config import load_config, replace
 from dms_ray.data.shards import read_table
-from dms_ray.data.synthetic import write_synthetic_shards
+from dms_ray.data.synthetic_set import write_synthetic_shards
 from dms_ray.data.views_io import MissingViewError, write_oracle_views
 from dms_ray.depth.backbones import build_backbone, disp_output, tiny_kwargs
-from dms_ray.depth.training import (
-    AugmentConfig,
-    Jitter,
-    LossConfig,
-    StepState,
-    apply_jitter,
-    collate,
-    decode_example,
-    evaluate,
-    predict,
-    random_crop,
-    train_step,
-)
-from dms_ray.train_depth import (
-    DepthConfig,
-    build_model,
-    load_tables,
-    train_depth,
-    train_depth_inprocess,
-)
+from dms_ray.depth.batch import Jitter, apply_jitter, collate, random_crop
+from dms_ray.depth.config import AugmentConfig, DepthConfig, LossConfig
+from dms_ray.depth.data import decode_example, load_tables
+from dms_ray.depth.evaluation import evaluate
+from dms_ray.depth.loop import build_model, train_depth_inprocess
+from dms_ray.depth.step import StepState, predict, train_step
+from dms_ray.distributed.train_depth import train_depth
 
 CONF = Path(__file__).resolve().parent.parent / "conf" / "depth"
 USE = ("r", "ll", "rr", "c")

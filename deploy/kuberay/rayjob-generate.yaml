@@ -6,6 +6,12 @@
 #   /mnt/data/shards/<dataset>   stereo shards (jobs/make_shards.py)
 #   /mnt/data/models/<model>     a DMS checkpoint folder (jobs/train_generator.py output)
 # Outputs go to /mnt/data/views/<dataset>; re-applying resumes (written samples are skipped).
+# Security: Ray token auth (authOptions below: KubeRay keeps the token in a Secret and sets
+#   RAY_AUTH_MODE / RAY_AUTH_TOKEN on every pod and the submitter); the head Service is ClusterIP
+#   (dashboard and jobs API reachable inside the cluster only, with the token; from a laptop:
+#   kubectl port-forward svc/<cluster>-head-svc 8265:8265); no Ingress. MLflow
+#   (deploy/mlflow/mlflow-server.yaml) needs a login: the Secret "mlflow-client" (username,
+#   password; deploy/mlflow/README.md) becomes MLFLOW_TRACKING_USERNAME / _PASSWORD.
 apiVersion: ray.io/v1
 kind: RayJob
 metadata:
@@ -27,8 +33,10 @@ spec:
     authOptions:
       mode: token
     headGroupSpec:
+      serviceType: ClusterIP  # never LoadBalancer / NodePort: the jobs API runs any code
+      enableIngress: false
       rayStartParams:
-        dashboard-host: "0.0.0.0"
+        dashboard-host: "0.0.0.0"  # the pod's address, for the ClusterIP Service and the submitter
         num-gpus: "0"
       template:
         spec:
@@ -36,6 +44,11 @@ spec:
             - name: ray-head
               image: dms-ray:0.1.0
               workingDir: /home/ray/dms-ray
+              env: &mlflow-login
+                - name: MLFLOW_TRACKING_USERNAME
+                  valueFrom: {secretKeyRef: {name: mlflow-client, key: username}}
+                - name: MLFLOW_TRACKING_PASSWORD
+                  valueFrom: {secretKeyRef: {name: mlflow-client, key: password}}
               resources:
                 requests: {cpu: "4", memory: 16Gi}
                 limits: {cpu: "4", memory: 16Gi}
@@ -56,6 +69,7 @@ spec:
               - name: ray-worker
                 image: dms-ray:0.1.0
                 workingDir: /home/ray/dms-ray
+                env: *mlflow-login
                 resources:
                   requests: {cpu: "8", memory: 48Gi, nvidia.com/gpu: "1"}
                   limits: {cpu: "8", memory: 48Gi, nvidia.com/gpu: "1"}

@@ -14,7 +14,11 @@ Two steps, so a Ray job can list cheaply on the driver and decode in tasks:
 
 A file the layout expects but cannot find (say a right image missing for a left one) is not an
 error at listing time: the reference names the expected path and :func:`load_ref` fails on it,
-so one bad sample never stops a listing.
+so one bad sample never stops a listing. The other way round, where pairs are matched by name
+(generic, KITTI, KITTI raw, FlyingThings3D, Sintel): a right image without a left one is logged
+(a warning naming the files) and listed as a reference whose left is the expected path, so
+:func:`load_ref` reports it (``no left image``) and the jobs record it as a bad sample
+(``errors.csv`` of ``jobs/make_shards.py``, the error rows of ``jobs/generate.py``).
 
 Layouts (``LAYOUTS`` / :func:`open_layout`; ``split`` is a subset name or a split-file path):
 
@@ -53,23 +57,21 @@ Notes on ground truth:
 
 from __future__ import annotations
 
+import logging
 import os
 import re
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
-from dms_ray.data.formats import (
-    IMAGE_SUFFIXES,
-    FormatError,
-    read_disparity,
-    read_image,
-    read_mask,
-)
+from dms_ray.data.disparity_io import read_disparity
+from dms_ray.data.formats import IMAGE_SUFFIXES, FormatError, read_image, read_mask
 from dms_ray.data.shards import StereoSample
+
+log = logging.getLogger(__name__)
 
 
 class LayoutError(ValueError):
@@ -120,6 +122,9 @@ def _hw(shape: tuple[int, ...]) -> str:
 
 def load_ref(ref: SampleRef) -> StereoSample:
     """Decode ``ref`` into a :class:`StereoSample`; errors name the file and the problem."""
+    if not os.path.exists(ref.left) and os.path.exists(ref.right):
+        raise SampleError(f"{ref.sample_id}: no left image for the right image {ref.right} "
+                          f"(expected {ref.left})")
     left = read_image(ref.left)  # [H, W, 3] uint8
     right = read_image(ref.right)
     if left.shape != right.shape:
@@ -215,6 +220,18 @@ def _stems(path: Path, suffixes: tuple[str, ...]) -> dict[str, str]:
         ):
             out[stem] = name
     return out
+
+
+def _orphan_rights(lefts: Iterable[str], rights: Iterable[str], right_dir: Path) -> list[str]:
+    """Names with a right image but no left one, in ``rights`` order, logged as a warning that
+    names the files; the layouts list them (see the module docstring), never drop them."""
+    have = set(lefts)
+    orphans = [r for r in rights if r not in have]
+    if orphans:
+        shown = ", ".join(orphans[:10]) + (f" and {len(orphans) - 10} more" if len(orphans) > 10 else "")
+        log.warning("%d right image(s) in %s have no left image: %s (listed as bad samples)",
+                    len(orphans), right_dir, shown)
+    return orphans
 
 
 def read_split_file(path: str | Path) -> list[list[str]]:
@@ -340,6 +357,8 @@ class _KittiBenchmark(Layout):
                 frames.append(fid if "_" in fid else f"{fid}_10")
         else:
             frames = [s for s in _stems(left_dir, (".png",)) if s.endswith("_10")]
+            frames += _orphan_rights(frames, [s for s in _stems(right_dir, (".png",))
+                                              if s.endswith("_10")], right_dir)
         for fid in frames:
             yield SampleRef(
                 sample_id=f"{self.name}/{subset}/{fid}",
@@ -423,7 +442,11 @@ class KittiRawLayout(Layout):
                 if not _KITTI_RAW_DRIVE.match(drive):
                     continue
                 left_dir = self.root / date / drive / "image_02" / "data"
-                for frame in _stems(left_dir, (".png", ".jpg", ".jpeg")):
+                right_dir = self.root / date / drive / "image_03" / "data"
+                frames = list(_stems(left_dir, (".png", ".jpg", ".jpeg")))
+                frames += _orphan_rights(frames, _stems(right_dir, (".png", ".jpg", ".jpeg")),
+                                         right_dir)
+                for frame in frames:
                     yield self._frame_ref(f"{date}/{drive}", frame)
 
 
@@ -452,7 +475,10 @@ class FlyingThings3DLayout(Layout):
         for letter in _subdirs(frames):
             for seq in _subdirs(frames / letter):
                 seq_dir = frames / letter / seq
-                for stem in _stems(seq_dir / "left", (".png",)):
+                stems = list(_stems(seq_dir / "left", (".png",)))
+                stems += _orphan_rights(stems, _stems(seq_dir / "right", (".png",)),
+                                        seq_dir / "right")
+                for stem in stems:
                     disp = disp_root / letter / seq
                     yield SampleRef(
                         sample_id=f"{self.name}/{self.split}/{letter}/{seq}/{stem}",
@@ -489,8 +515,11 @@ class SintelLayout(Layout):
         right_root = base / f"{self.render_pass}_right"
         disp_root = base / "disparities"
         mask_roots = [(m, base / m) for m in self.mask_dirs if (base / m).is_dir()]
-        for scene in _subdirs(left_root):
-            for stem in _stems(left_root / scene, (".png",)):
+        scenes = _subdirs(left_root)
+        for scene in scenes + [s for s in _subdirs(right_root) if s not in scenes]:
+            stems = list(_stems(left_root / scene, (".png",)))
+            stems += _orphan_rights(stems, _stems(right_root / scene, (".png",)), right_root / scene)
+            for stem in stems:
                 fname = f"{stem}.png"
                 yield SampleRef(
                     sample_id=f"{self.name}/{self.render_pass}/{scene}/{stem}",
@@ -567,9 +596,9 @@ class GenericLayout(Layout):
         if self.split_file is not None:
             names = [fields[0] for fields in read_split_file(self.split_file)]
         else:
-            names = list(lefts)
+            names = list(lefts) + _orphan_rights(lefts, rights, right_dir)
         for name in names:
-            left_name = lefts.get(name, f"{name}.png")
+            left_name = lefts.get(name) or rights.get(name) or f"{name}.png"
             right_name = rights.get(name, left_name)
             dl, dr = disps["left"].get(name), disps["right"].get(name)
             yield SampleRef(

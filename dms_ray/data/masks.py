@@ -1,11 +1,11 @@
-"""Evaluation masks derived from ground-truth disparity (DESIGN.md convention).
+"""Evaluation masks derived from ground-truth disparity (docs/DESIGN.md convention).
 
 Left pixel ``(x, y)`` with disparity ``d >= 0`` is seen by the view at baseline position ``s``
 at ``(x - s*d, y)``; the right view is ``s = 1``.
 
 - :func:`out_of_frame_mask`: the match ``x - s*d`` falls outside the pixel centres ``[0, W-1]``.
 - :func:`occlusion_mask`: left-right consistency fails, ``|d_l(x) - d_r(x - d_l(x))| >= 1 px``
-  (the DMS paper prints ``x + d``, a sign slip under this convention; DESIGN.md).
+  (the DMS paper prints ``x + d``, a sign slip under this convention; docs/DESIGN.md).
 
 Both are False where the left disparity is NaN (no ground truth: neither class is known), and
 the two are disjoint: a pixel whose match leaves the frame is out-of-frame, never occluded.

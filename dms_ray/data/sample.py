@@ -4,7 +4,7 @@
 al., GCPR 2014) at 500x741 inside the scikit-image wheel (``skimage/data/motorcycle_*.png`` and
 ``motorcycle_disp.npz``), so it loads offline. Its left disparity marks "no ground truth" with
 ``+inf`` (the docstring says NaN; both are handled) and pairs ``L(x)`` with ``R(x - d)``, the
-DESIGN.md convention. scikit-image is a dev extra, imported only when the pair is asked for.
+the docs/DESIGN.md convention. scikit-image is a dev extra, imported only when the pair is asked for.
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 
 from dms_ray.data.shards import StereoSample
-from dms_ray.data.synthetic import SceneConfig, render_scene, split_for_index, to_stereo_sample
+from dms_ray.data.synthetic import SceneConfig, render_scene
+from dms_ray.data.synthetic_set import split_for_index, to_stereo_sample
 
 MOTORCYCLE_ID = "middlebury2014/motorcycle"
 SAMPLE_DATASETS = ("default", "motorcycle", "synthetic")

@@ -1,4 +1,4 @@
-"""Parquet stereo shards and generated-view shards (schemas are contracts: DESIGN.md).
+"""Parquet stereo shards and generated-view shards (schemas are contracts: docs/DESIGN.md).
 
 Stereo shard row: ``sample_id`` (unique, stable), ``left``/``right`` (PNG bytes, 8-bit RGB),
 ``height``, ``width``, optional ``disp_left``/``disp_right`` (float32 LE raw bytes, NaN = no GT),
@@ -80,12 +80,39 @@ def part_files(directory: str | Path) -> list[Path]:
     return sorted(p for p in path.glob("*.parquet") if not p.name.startswith("."))
 
 
+TMP_SUFFIX = ".tmp"
+
+
+def temp_path(path: Path) -> Path:
+    """A hidden, unique temporary name beside ``path`` (same filesystem, so the rename is atomic);
+    :func:`remove_stale_temp_files` recognises it."""
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to a temporary file beside ``path`` and rename it into place; a failed write
+    (disk full, …) removes its temporary file and re-raises."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    tmp = temp_path(path)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def remove_stale_temp_files(folder: str | Path) -> list[Path]:
+    """Remove the temporary files (``.NAME.XXXXXXXX.tmp``) that killed writers left under
+    ``folder``; returns what was removed."""
+    root = Path(folder)
+    if not root.is_dir():
+        return []
+    stale = [p for p in root.rglob(f".*{TMP_SUFFIX}") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
 
 
 class ShardWriter:

@@ -1,6 +1,6 @@
 """Generated-view shards: long rows (one per sample and view) and their wide, per-sample form.
 
-Long row (**contract**, DESIGN.md): ``sample_id``, ``view``, ``position``, ``image`` (PNG) plus
+Long row (**contract**, ``docs/DESIGN.md``): ``sample_id``, ``view``, ``position``, ``image`` (PNG) plus
 provenance (``generator``, ``steps``, ``scheduler``, ``seed``, ``params_key``).
 
 Stage 2 needs, per stereo sample, every view it trains with. :func:`wide_views` pivots the long
@@ -18,6 +18,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from dms_ray.data.rows import view_row
 from dms_ray.data.shards import VIEW_SCHEMA, ShardError, ShardWriter, part_files, read_table
 from dms_ray.views import ViewSpec, get_view
 
@@ -118,9 +119,6 @@ def write_oracle_views(stereo_dir: str | Path, output: str | Path, views: Sequen
     with ShardWriter(output, VIEW_SCHEMA) as writer:
         for row in table.slice(0, limit or None).to_pylist():
             for name in views:
-                writer.write({"sample_id": row["sample_id"], "view": name,
-                              "position": get_view(name).position, "image": row[name],
-                              "height": row["height"], "width": row["width"],
-                              "generator": "oracle", "steps": 0, "scheduler": "none",
-                              "seed": 0, "params_key": "oracle"})
+                writer.write(view_row(row["sample_id"], name, get_view(name).position, row[name],
+                                      row["height"], row["width"], "oracle", 0, "none", 0, "oracle"))
     return Path(output)

@@ -1,4 +1,4 @@
-"""Disparity geometry on the left image (DESIGN.md, convention **contract**).
+"""Disparity geometry on the left image (docs/DESIGN.md, convention **contract**).
 
 Disparity ``d >= 0`` lives on the left image, in pixels of the image it is given at. A left pixel
 ``(x, y)`` is seen by the view at baseline position ``s`` (left 0, right 1, ll -1, rr 2, c 0.5, …)
@@ -124,7 +124,7 @@ def out_of_frame_mask(disp: torch.Tensor, position: Position = 1.0) -> torch.Ten
 def left_right_occlusion(
     disp_left: torch.Tensor, disp_right: torch.Tensor, threshold_px: float = 1.0
 ) -> torch.Tensor:
-    """Left pixels that fail the left-right consistency check (DESIGN.md, Evaluation).
+    """Left pixels that fail the left-right consistency check (docs/DESIGN.md, Evaluation).
 
     A left pixel is occluded when ``|d_l(x) - d_r(x - d_l(x))| >= threshold_px``; ``d_r`` is read
     at the nearest pixel. Out-of-frame pixels (``x - d_l < 0``) are not flagged here (see

@@ -234,28 +234,40 @@ def multiscale_loss(
     automask: bool = False,
     alpha: float = 0.85,
     disp_in_scale_px: bool = True,
+    scale_weighting: str = "equal",
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor | list[float]]]:
     """Weighted sum over scales of the minimum reprojection loss plus smoothness (Monodepth2 style).
 
     Each scale's disparity is upsampled to full resolution before warping the full-resolution
     views (Monodepth2's "multi-scale estimation"); its smoothness term is computed at the
     scale's own resolution against the left image resized there, weighted by
-    ``smoothness_weight / 2**i`` as in Monodepth2.
+    ``smoothness_weight / 2**i`` as in Monodepth2. Scale ``i``'s term (photometric + smoothness)
+    is weighted by ``weights[i]``; without ``weights``, ``scale_weighting`` picks them:
+    ``"equal"`` (default): ``1 / num_scales`` each, the mean over scales as in Monodepth2;
+    ``"halving"``: ``0.5**i`` (full resolution 1, then 0.5, 0.25, ...; the default before).
 
     Args:
         left: ``[B, C, H, W]``; views: ``{s: [B, C, H, W]}``.
         disps: ``[B, 1, h_i, w_i]`` per scale, full resolution (or finest) first.
-        weights: per-scale weights; default ``1/2**i`` (:func:`scale_weights`).
+        weights: explicit per-scale weights (override ``scale_weighting``).
         smoothness_weight: weight of the edge-aware smoothness at scale 0.
         disp_in_scale_px: disparities are in pixels of their own scale (multiplied by ``W / w_i``
             when upsampled); False if every scale already predicts full-resolution pixels.
+        scale_weighting: ``"equal"`` or ``"halving"``.
     Returns:
         loss: scalar. extras: ``photometric`` and ``smoothness`` ``[num_scales]`` (unweighted
         per-scale terms) plus the full-scale extras of :func:`min_reprojection_loss`.
     """
     if not disps:
         raise LossInputError("multiscale_loss: disps is empty")
-    weights = list(scale_weights(len(disps)) if weights is None else weights)
+    if scale_weighting not in ("equal", "halving"):
+        raise LossInputError(
+            f"multiscale_loss: scale_weighting must be 'equal' or 'halving', got {scale_weighting!r}"
+        )
+    if weights is None:
+        n = len(disps)
+        weights = [1.0 / n] * n if scale_weighting == "equal" else scale_weights(n)
+    weights = list(weights)
     if len(weights) != len(disps):
         raise LossInputError(
             f"multiscale_loss: {len(weights)} weights for {len(disps)} disparity scales"

@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
+from dms_ray.tracking import TrackingConfig
+
 # ``model.pretrained`` values that build a fresh model instead of loading a folder
 NEW_TINY = "new:tiny"
 
@@ -60,35 +63,27 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class ScalingConf:
+class ScalingConfig:
     num_workers: int = 1
     use_gpu: Literal["auto", "yes", "no"] = "auto"  # auto: GPUs only if the cluster has them
     cpus_per_worker: float = 1.0
 
 
 @dataclass(frozen=True)
-class CheckpointConf:
+class CheckpointConfig:
     every_steps: int = 200
     keep: int = 3
     save_frozen: Literal["auto", "yes", "no"] = "auto"  # auto: VAE/text encoder only for tiny
 
 
 @dataclass(frozen=True)
-class ValConf:
+class ValConfig:
     every_steps: int = 200
     max_samples: int = 8
     steps: int = 20
     scheduler: Literal["ddim", "ddpm"] = "ddim"
     seed: int = 0
     views: tuple[str, ...] = ("r_hat", "l_hat", "ll", "rr", "c")
-
-
-@dataclass(frozen=True)
-class TrackingConf:
-    enabled: bool = True
-    experiment: str = "dms-generator"
-    tracking_uri: str | None = None  # None: sqlite under --output
-    image_every: int = 1  # log a picture at every n-th validation
 
 
 @dataclass(frozen=True)
@@ -101,10 +96,12 @@ class GeneratorJobConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    scaling: ScalingConf = field(default_factory=ScalingConf)
-    checkpoint: CheckpointConf = field(default_factory=CheckpointConf)
-    val: ValConf = field(default_factory=ValConf)
-    tracking: TrackingConf = field(default_factory=TrackingConf)
+    scaling: ScalingConfig = field(default_factory=ScalingConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    val: ValConfig = field(default_factory=ValConfig)
+    # tracking_uri None: a SQLite store under ``output``
+    tracking: TrackingConfig = field(
+        default_factory=lambda: TrackingConfig(experiment="dms-generator"))
 
     def __post_init__(self) -> None:
         t = self.train
@@ -121,3 +118,9 @@ class GeneratorJobConfig:
     @property
     def global_batch(self) -> int:
         return self.scaling.num_workers * self.train.batch_size * self.train.grad_accum
+
+
+# Command-line flags of the job, each next to the config key it sets (dms_ray.cli).
+FLAGS = (Flag("data.shards", "stereo shard folder(s), comma-separated", name="data"), OUTPUT,
+         TRACKING_URI, Flag("train.max_steps", "train until this global step"),
+         Flag("backend", "ray (Ray Train) or local (this process)"))

@@ -23,6 +23,8 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from dms_ray.generator.tiny_vae import PixelUnshuffleVAE
+
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
 PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "v_prediction", "sample")
 COMPONENTS: tuple[str, ...] = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
@@ -328,8 +330,6 @@ def _load_vae(path: Path) -> nn.Module:
     cfg = _read_json(path / "config.json")
     name = cfg.get("_class_name", "AutoencoderKL")
     if name == "PixelUnshuffleVAE":
-        from dms_ray.generator.tiny import PixelUnshuffleVAE
-
         return PixelUnshuffleVAE.from_pretrained(path)
     from diffusers import AutoencoderKL
 

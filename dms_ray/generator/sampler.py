@@ -21,8 +21,8 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
+from dms_ray.data.padding import pad_to_multiple
 from dms_ray.generator.model import DMSModel
 from dms_ray.views import ViewSpec
 
@@ -54,15 +54,6 @@ def as_uint8_image(image: Any, what: str) -> np.ndarray:
             raise SamplerInputError(f"{what}: expected uint8 or float in [0, 1], got {arr.dtype}")
         arr = (np.clip(arr, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
     return np.ascontiguousarray(arr)
-
-
-def pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, tuple[int, int]]:
-    """Edge-replicate pad ``[B, C, H, W]`` on the bottom/right to multiples; returns (H, W)."""
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
-    if ph or pw:
-        x = F.pad(x, (0, pw, 0, ph), mode="replicate")
-    return x, (h, w)
 
 
 def resize_uint8(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -174,7 +165,8 @@ class DMSGenerator:
         # 4a. encode the (padded) sources
         src = torch.from_numpy(np.stack([it.source for it in chunk], 0))  # [N, h, w, 3]
         src = src.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # [N, 3, h, w]
-        src, (h, w) = pad_to_multiple(src, m)  # [N, 3, H', W']
+        src, pad = pad_to_multiple(src, m)  # [N, 3, H', W'], replicated bottom / right
+        h, w = pad.height, pad.width
         z_ref = model.encode(src.to(device)).to(self.dtype)  # [N, C, H'/f, W'/f]
         emb = model.prompt_embeds([it.view.prompt for it in chunk]).to(self.dtype)  # [N, L, D]
 

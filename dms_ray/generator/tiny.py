@@ -1,8 +1,9 @@
 """The tiny DMS preset: an SD-architecture generator built fully offline, trainable on 2 CPU cores.
 
-- Autoencoder: exact pixel-unshuffle x4 (:class:`PixelUnshuffleVAE`, 48 latent channels at H/4 x
-  W/4) behind the interface the code uses for ``AutoencoderKL``. A learned 8x VAE trained from
-  scratch reached only 19 dB in minutes (issue 3), so the tiny preset spends no capacity on it.
+- Autoencoder: exact pixel-unshuffle x4 (:class:`~dms_ray.generator.tiny_vae.PixelUnshuffleVAE`,
+  48 latent channels at H/4 x W/4) behind the interface the code uses for ``AutoencoderKL``. A
+  learned 8x VAE trained from scratch reached only 19 dB in minutes, so the tiny preset spends no
+  capacity on it.
 - UNet: a small ``UNet2DConditionModel`` (widths (64, 128, 128), one layer per block, attention
   only at the lowest resolution) with the condition concatenated on the input. The prompt also
   enters through diffusers' ``addition_embed_type="text"`` (pooled text tokens added to the time
@@ -20,49 +21,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
-from diffusers.configuration_utils import ConfigMixin, register_to_config
-from diffusers.models.autoencoders.vae import DecoderOutput, DiagonalGaussianDistribution
-from diffusers.models.modeling_outputs import AutoencoderKLOutput
-from diffusers.models.modeling_utils import ModelMixin
 
 from dms_ray.generator.model import DMSModel
-
-
-class PixelUnshuffleVAE(ModelMixin, ConfigMixin):
-    """Exact, parameter-free autoencoder: ``[B, 3, H, W] <-> [B, 3*f*f, H/f, W/f]``.
-
-    Same interface as ``AutoencoderKL`` where the project uses it: ``encode(x).latent_dist``
-    (``.mean``, ``.mode()``, ``.sample()``), ``decode(z).sample``, ``config.scaling_factor``,
-    ``config.latent_channels``, ``save_pretrained`` / ``from_pretrained``.
-    """
-
-    config_name = "config.json"
-
-    @register_to_config
-    def __init__(self, factor: int = 4, in_channels: int = 3, scaling_factor: float = 1.0,
-                 latent_channels: int | None = None) -> None:
-        super().__init__()
-        expected = in_channels * factor * factor
-        if latent_channels is not None and latent_channels != expected:
-            raise ValueError(f"latent_channels must be {expected} for factor {factor}")
-        self.register_to_config(latent_channels=expected)
-        # a buffer so dtype/device follow .to() and the state dict is not empty
-        self.register_buffer("_anchor", torch.zeros(1), persistent=True)
-
-    def encode(self, x: torch.Tensor, return_dict: bool = True) -> AutoencoderKLOutput:
-        f = self.config.factor
-        if x.shape[-2] % f or x.shape[-1] % f:
-            raise ValueError(f"PixelUnshuffleVAE: image size {tuple(x.shape[-2:])} is not a "
-                             f"multiple of {f}")
-        z = F.pixel_unshuffle(x, f)  # [B, 3*f*f, H/f, W/f]
-        dist = DiagonalGaussianDistribution(torch.cat([z, torch.zeros_like(z)], 1),
-                                            deterministic=True)
-        return AutoencoderKLOutput(latent_dist=dist) if return_dict else (dist,)
-
-    def decode(self, z: torch.Tensor, return_dict: bool = True) -> DecoderOutput:
-        x = F.pixel_shuffle(z, self.config.factor)  # [B, 3, h*f, w*f]
-        return DecoderOutput(sample=x) if return_dict else (x,)
+from dms_ray.generator.tiny_vae import PixelUnshuffleVAE
 
 
 def _bytes_to_unicode() -> dict[int, str]:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from dms_ray.data.shards import StereoSample, write_stereo_shards
-from dms_ray.data.synthetic import write_synthetic_shards
+from dms_ray.data.synthetic_set import write_synthetic_shards
 
 
 def middlebury_crops(num_train: int = 256, crop_hw: tuple[int, int] = (64, 128),

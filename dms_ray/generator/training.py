@@ -5,23 +5,24 @@ DMS (ICCV 2025, Sec. 3.1): both directions in every batch — (left, "to right")
 ``cat(z_ref, z_t)`` and is trained with MSE on the scheduler's target (epsilon, v or x0) at
 uniformly drawn timesteps.
 
-A batch is a dict ``{"left": [B, 3, H, W], "right": [B, 3, H, W]}`` of float images in [-1, 1].
+A batch is a dict ``{"left": [B, 3, H, W], "right": [B, 3, H, W]}`` of float images in [-1, 1]
+(:mod:`dms_ray.generator.batches` makes them from uint8 stereo pairs).
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from dms_ray.generator.model import DMSModel
+from dms_ray.torch_utils import unwrap
 
 PROMPT_TO_RIGHT = "to right"
 PROMPT_TO_LEFT = "to left"
@@ -121,7 +122,7 @@ def make_train_state(unet: nn.Module, s: StepSettings) -> TrainState:
     """Adam over the UNet's trainable parameters (the paper: Adam), EMA, fp16 grad scaler."""
     params = [p for p in unet.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=s.lr, weight_decay=s.weight_decay)
-    ema = EMA(_unwrap(unet), s.ema_decay) if s.ema_decay > 0 else None
+    ema = EMA(unwrap(unet), s.ema_decay) if s.ema_decay > 0 else None
     scaler = None
     if s.mixed_precision == "fp16":
         scaler = torch.amp.GradScaler("cuda" if torch.cuda.is_available() else "cpu")
@@ -140,10 +141,6 @@ def lr_at(step: int, s: StepSettings) -> float:
     if s.warmup_steps <= 0:
         return lr
     return lr * min(1.0, (step + 1) / s.warmup_steps)
-
-
-def _unwrap(m: nn.Module) -> nn.Module:
-    return m.module if hasattr(m, "module") else m
 
 
 def autocast(mode: str, device: torch.device) -> contextlib.AbstractContextManager:
@@ -243,67 +240,6 @@ def train_step(model: DMSModel, unet: nn.Module, scheduler: Any, state: TrainSta
     else:
         state.optimizer.step()
     if state.ema is not None:
-        state.ema.update(_unwrap(unet))
+        state.ema.update(unwrap(unet))
     state.global_step += 1
     return {"loss": total / len(micro_batches), "lr": lr, "grad_norm": grad_norm}
-
-
-# --------------------------------------------------------------------------------------------
-# augmentation and batching (numpy uint8 pairs -> float tensors)
-# --------------------------------------------------------------------------------------------
-
-
-def random_crop_pair(left: np.ndarray, right: np.ndarray, crop_hw: tuple[int, int],
-                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The same random window from both views (a stereo pair stays rectified).
-
-    Images smaller than the crop are edge-padded first. ``left``/``right`` uint8 ``(H, W, 3)``.
-    """
-    ch, cw = crop_hw
-    h, w = left.shape[:2]
-    if h < ch or w < cw:
-        pad = ((0, max(0, ch - h)), (0, max(0, cw - w)), (0, 0))
-        left, right = np.pad(left, pad, mode="edge"), np.pad(right, pad, mode="edge")
-        h, w = left.shape[:2]
-    y = int(rng.integers(0, h - ch + 1))
-    x = int(rng.integers(0, w - cw + 1))
-    return left[y:y + ch, x:x + cw], right[y:y + ch, x:x + cw]
-
-
-def mirror_swap(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flip both views horizontally and swap them: still a valid (left, right) stereo pair."""
-    return right[:, ::-1], left[:, ::-1]
-
-
-def to_tensor(images: Sequence[np.ndarray]) -> torch.Tensor:
-    """uint8 ``(H, W, 3)`` images -> float ``[B, 3, H, W]`` in [-1, 1]."""
-    arr = np.stack([np.ascontiguousarray(im) for im in images], 0)  # [B, H, W, 3]
-    return torch.from_numpy(arr).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
-
-
-def augment_batch(pairs: Sequence[tuple[np.ndarray, np.ndarray]], crop_hw: tuple[int, int],
-                  rng: np.random.Generator, mirror: bool = True) -> dict[str, torch.Tensor]:
-    """Random crops (+ mirror-and-swap with probability 1/2) -> ``{"left", "right"}`` tensors."""
-    lefts, rights = [], []
-    for left, right in pairs:
-        l_c, r_c = random_crop_pair(left, right, crop_hw, rng)
-        if mirror and rng.random() < 0.5:
-            l_c, r_c = mirror_swap(l_c, r_c)
-        lefts.append(l_c)
-        rights.append(r_c)
-    return {"left": to_tensor(lefts), "right": to_tensor(rights)}
-
-
-def cycle_batches(pairs: Sequence[tuple[np.ndarray, np.ndarray]], batch_size: int,
-                  crop_hw: tuple[int, int], rng: np.random.Generator, mirror: bool = True
-                  ) -> Iterator[dict[str, torch.Tensor]]:
-    """Endless shuffled augmented batches over an in-memory list of pairs."""
-    if not pairs:
-        raise ValueError("no training pairs")
-    while True:
-        order = rng.permutation(len(pairs))
-        for i in range(0, len(order) - batch_size + 1, batch_size):
-            yield augment_batch([pairs[j] for j in order[i:i + batch_size]], crop_hw, rng, mirror)
-        if len(order) < batch_size:
-            yield augment_batch([pairs[j] for j in rng.integers(0, len(pairs), batch_size)],
-                                crop_hw, rng, mirror)

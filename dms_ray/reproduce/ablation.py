@@ -69,8 +69,8 @@ def evaluate_network(model: Any, scenes: Sequence[EvalScene]) -> tuple[dict[str,
                                                                        list[np.ndarray]]:
     """``stereo_metrics`` of a disparity network on the held-out scenes, exact masks, pixels
     pooled over the scenes. Returns (metrics, per-scene predictions)."""
+    from dms_ray.depth.evaluation import predict_disparity
     from dms_ray.depth.metrics import stereo_metrics
-    from dms_ray.depth.training import predict_disparity
 
     preds = [predict_disparity(model, {"left": s.sample.left, "right": s.sample.right})
              for s in scenes]
@@ -87,7 +87,9 @@ def train_and_evaluate(task: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from dms_ray.config import load_config
-    from dms_ray.train_depth import STATE_FILE, DepthConfig, build_model, train_depth_inprocess
+    from dms_ray.depth.checkpoints import STATE_FILE
+    from dms_ray.depth.config import DepthConfig
+    from dms_ray.depth.loop import build_model, train_depth_inprocess
 
     cfg = from_dict(ReproduceConfig, task["cfg"])
     job = TrainJob(task["backbone"], task["source"], tuple(task["views"]))

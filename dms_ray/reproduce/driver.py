@@ -130,8 +130,8 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
     """
     import torch
 
-    from dms_ray.data.synthetic import write_synthetic_shards
-    from dms_ray.generate import generator_id
+    from dms_ray.data.synthetic_set import write_synthetic_shards
+    from dms_ray.generator.plan import generator_id
     from dms_ray.tracking import git_revision
 
     torch.set_num_threads(1)  # SGM and (with workers = 1) everything else: many small ops
@@ -251,25 +251,21 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
 
 
 def build_parser():
-    import argparse
+    """The job's parser in the common style (``dms_ray.cli``) plus its own switches."""
+    from dms_ray.cli import Flag, job_parser
 
-    p = argparse.ArgumentParser(
-        description="Reproduce the DMS paper's claims at small scale and write RESULTS.md.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        epilog="Trailing KEY=VALUE arguments override ReproduceConfig fields, e.g. "
-               "train_steps=200 backbones=[pasmnet].")
+    flags = (Flag("model", "generator: tiny or a model folder (default: tiny)"),
+             Flag("workers", "processes (default: the preset's 2)"))
+    p = job_parser("Reproduce the DMS paper's claims at small scale and write RESULTS.md.\n\n"
+                   "Trailing KEY=VALUE arguments override ReproduceConfig fields, e.g. "
+                   "train_steps=200 backbones=[pasmnet].", flags)
     p.add_argument("--quick", action="store_true", help="the CI preset (minutes; not results)")
-    p.add_argument("--output", default="docs", help="where RESULTS.md and results/ go")
+    p.add_argument("--output", default="docs", help="where RESULTS.md and results/ go (default: docs)")
     p.add_argument("--work", help="scratch folder for shards, views, checkpoints "
-                                  "(None: outputs/reproduce_MODE)")
-    p.add_argument("--model", help="generator: tiny or a model folder (None: tiny)")
-    p.add_argument("--workers", type=int, help="processes (None: the preset's 2)")
-    p.add_argument("--config", help="optional YAML with ReproduceConfig fields")
+                                  "(default: outputs/reproduce_MODE)")
     p.add_argument("--tracking-uri", help="MLflow URI (default: sqlite under ./runs)")
     p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
-    p.add_argument("--log-level", default="INFO")
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
-    return p
+    return p, flags
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "python jobs/reproduce.py") -> int:
@@ -277,16 +273,15 @@ def main(argv: Sequence[str] | None = None, prog: str = "python jobs/reproduce.p
     import shlex
     import sys
 
-    from dms_ray.cli import setup_logging
+    from dms_ray.cli import flag_overrides, setup_logging
     from dms_ray.config import ConfigError
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    parser, flags = build_parser()
+    args = parser.parse_args(argv)
     setup_logging(args.log_level)
-    extra = [f"model={args.model}"] if args.model else []
-    extra += [f"workers={args.workers}"] if args.workers else []
     try:
-        cfg = make_config(args.quick, args.config, [*extra, *args.overrides])
+        cfg = make_config(args.quick, args.config, [*flag_overrides(args, flags), *args.overrides])
     except (ConfigError, ReproduceError) as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2

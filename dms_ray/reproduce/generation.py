@@ -48,9 +48,11 @@ def merge_chunks(tasks: Sequence[dict[str, Any]], outs: Sequence[list[dict[str, 
 
 def write_view_shards(folder: Path, generated: dict[str, dict[str, np.ndarray]],
                       cfg: ReproduceConfig) -> Path:
-    """Generated views as view shards (DESIGN.md schema) that stage 2 reads like any other."""
+    """Generated views as view shards (the generated-view schema) that stage 2 reads like any other."""
     from dms_ray.data.codec import encode_png
-    from dms_ray.generate import generator_id, params_key, write_part
+    from dms_ray.data.rows import view_row
+    from dms_ray.generator.outputs import write_part
+    from dms_ray.generator.plan import generator_id, params_key
     from dms_ray.views import STANDARD
 
     gid = generator_id(cfg.model)
@@ -58,11 +60,8 @@ def write_view_shards(folder: Path, generated: dict[str, dict[str, np.ndarray]],
     for sid, views in generated.items():
         for name, img in views.items():
             spec = STANDARD[name]
-            rows.append({"sample_id": sid, "view": name, "position": float(spec.position),
-                         "image": encode_png(img), "height": img.shape[0], "width": img.shape[1],
-                         "generator": gid, "steps": cfg.gen_steps, "scheduler": cfg.gen_scheduler,
-                         "seed": cfg.gen_seed,
-                         "params_key": params_key(gid, spec, cfg.gen_steps, cfg.gen_scheduler,
-                                                  cfg.gen_seed)})
+            key = params_key(gid, spec, cfg.gen_steps, cfg.gen_scheduler, cfg.gen_seed)
+            rows.append(view_row(sid, name, spec.position, encode_png(img), img.shape[0], img.shape[1],
+                                 gid, cfg.gen_steps, cfg.gen_scheduler, cfg.gen_seed, key))
     write_part(folder, rows)
     return folder

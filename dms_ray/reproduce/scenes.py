@@ -23,13 +23,8 @@ class EvalScene:
 def held_out_scenes(cfg: ReproduceConfig) -> list[EvalScene]:
     """``held_out_synthetic(num_eval)`` plus ``masks_for`` of each scene's geometry."""
     from dms_ray.data.sample import held_out_synthetic
-    from dms_ray.data.synthetic import (
-        SceneConfig,
-        masks_for,
-        sample_scene,
-        split_for_index,
-        synthetic_sample_id,
-    )
+    from dms_ray.data.synthetic import SceneConfig, masks_for, sample_scene, synthetic_sample_id
+    from dms_ray.data.synthetic_set import split_for_index
 
     samples = held_out_synthetic(cfg.num_eval, cfg.height, cfg.width, cfg.scene_seed)
     scene_cfg = SceneConfig(height=cfg.height, width=cfg.width)

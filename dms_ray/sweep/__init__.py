@@ -8,12 +8,12 @@ The plan, built on the driver (:func:`run_sweep`):
    (:func:`variants`: view subsets and X rows) and the Tune search space (:func:`param_space`);
 2. check views: every position any trial needs must be in the view source for every training
    sample, **before** any trial starts (:func:`check_views`); with ``generate_missing`` the
-   generation pipeline (:func:`dms_ray.generate.run_generate`) first runs once for the missing
+   generation pipeline (:func:`dms_ray.distributed.generate.run_generate`) first runs once for the missing
    views (one pass shared by all trials);
 3. resources: each trial's request (in-process CPU trial: ``resources.cpus_per_trial``; a
    ``TorchTrainer`` trial: a small driver share, its workers ask for their own) and
    ``max_concurrent_trials`` from the cluster's resources (:func:`max_concurrent`), keeping
-   ``resources.reserve_cpus`` free for Ray Data stages (DESIGN.md: trials that hold every CPU
+   ``resources.reserve_cpus`` free for Ray Data stages (docs/DESIGN.md: trials that hold every CPU
    stall them);
 4. MLflow: one parent run (param ``sweep.role = parent``, the sweep config flattened), then
    ``Tuner.fit()``; every trial (:func:`sweep_trial`, a function trainable in its own worker
@@ -25,11 +25,15 @@ The plan, built on the driver (:func:`run_sweep`):
 5. finish: trial runs left RUNNING by a killed worker are closed (FAILED / KILLED), failures
    (with retries) are listed, ``compare`` (:mod:`dms_ray.compare`) writes the ablation table to
    ``OUTPUT/<stamp>/compare`` and the parent run, and :meth:`SweepResult.report` prints where
-   the store is and the exact ``jobs/compare.py`` / ``mlflow ui`` commands.
+   the store is and the exact ``jobs/compare.py`` / ``mlflow ui`` commands. Tune retries
+   (``max_failures``) are for lost workers and nodes only: a deterministic failure (a plug-in
+   that cannot be imported, a config error, missing views) ends its trial failed on the first
+   attempt (:data:`DETERMINISTIC`), and ``jobs/sweep.py`` exits 1 when any trial failed.
 
-Trials that are one worker on CPU run :func:`dms_ray.train_depth.train_depth_inprocess` in the
+Trials that are one worker on CPU run :func:`dms_ray.depth.loop.train_depth_inprocess` in the
 trial process and report each evaluation with ``ray.tune.report``; others (several workers, or
-GPUs) build the ``TorchTrainer`` inside the trial (:func:`dms_ray.train_depth.train_depth`) with
+GPUs) build the ``TorchTrainer`` inside the trial
+(:func:`dms_ray.distributed.train_depth.train_depth`) with
 ``TuneReportCallback`` (``ray.tune.integration.ray_train``) and :class:`MlflowTrainCallback`.
 Everything a trial needs travels in its Tune config (absolute paths, the tracking URI, the
 parent run id), never in driver globals.
@@ -46,7 +50,6 @@ from dms_ray.sweep.config import (
     SweepConfig,
     SweepDataConfig,
     SweepError,
-    SweepTrackingConfig,
     SyntheticConfig,
     Variant,
     base_depth_config,
@@ -79,7 +82,9 @@ from dms_ray.sweep.space import (
     varying_keys,
 )
 from dms_ray.sweep.trial import (
+    ATTEMPTS_FILE,
     BEST_DIR,
+    DETERMINISTIC,
     RUN_ID_FILE,
     SKIP_METRIC_PREFIXES,
     SKIP_METRICS,
@@ -104,10 +109,11 @@ from dms_ray.sweep.views import (
 )
 
 __all__ = [
-    "BEST_DIR", "BestCheckpoint", "FailureLog", "GENERATED", "MlflowTrainCallback", "ORACLE",
+    "ATTEMPTS_FILE", "BEST_DIR", "BestCheckpoint", "DETERMINISTIC", "FailureLog", "GENERATED",
+    "MlflowTrainCallback", "ORACLE",
     "RUN_ID_FILE", "ResourcesConfig", "SKIP_METRICS", "SKIP_METRIC_PREFIXES", "SchedulerConfig",
     "SpaceConfig", "SweepConfig", "SweepDataConfig", "SweepError", "SweepResult",
-    "SweepTrackingConfig", "SyntheticConfig", "TrialOutcome", "TrialSettings", "Variant",
+    "SyntheticConfig", "TrialOutcome", "TrialSettings", "Variant",
     "asha_scheduler", "base_depth_config", "check_params", "check_views", "collect_outcomes",
     "compare_sweep", "completed_training", "dotted", "evaluations_per_trial",
     "generate_missing_views", "generator_by_view", "log_outputs", "log_step", "max_concurrent",

@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dms_ray.config import ConfigError, load_config, replace
-from dms_ray.generate import GenerateConfig
+from dms_ray.generator.plan import GenerateConfig
+from dms_ray.tracking import TrackingConfig
 
 ORACLE = "oracle"
 GENERATED = "generated"  # data.views shorthand: OUTPUT/generated/views (made by --generate-missing)
@@ -117,12 +118,6 @@ class ResourcesConfig:
 
 
 @dataclass(frozen=True)
-class SweepTrackingConfig:
-    experiment: str = "dms-sweep"
-    tracking_uri: str | None = None
-
-
-@dataclass(frozen=True)
 class SweepConfig:
     """``jobs/sweep.py`` settings (``conf/sweep/*.yaml``)."""
 
@@ -139,12 +134,16 @@ class SweepConfig:
     resources: ResourcesConfig = field(default_factory=ResourcesConfig)
     max_failures: int = 1  # retries per trial
     generate: GenerateConfig = field(default_factory=GenerateConfig)  # for --generate-missing
-    tracking: SweepTrackingConfig = field(default_factory=SweepTrackingConfig)
+    # experiment, tracking_uri, run_name (of the parent run; default: name), parent_run_id
+    tracking: TrackingConfig = field(default_factory=lambda: TrackingConfig(experiment="dms-sweep"))
     compare: bool = True
 
     def __post_init__(self) -> None:
         if self.num_samples < 1 or self.max_failures < 0:
             raise ValueError("num_samples >= 1 and max_failures >= 0")
+        if not self.tracking.enabled:
+            raise ValueError("tracking.enabled=false: a sweep records every trial in MLflow "
+                             "(compare reads them back); point tracking.tracking_uri elsewhere")
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", self.name):
             raise ValueError(f"name {self.name!r}: letters, digits, '_', '.', '-' only")
 
@@ -162,7 +161,7 @@ def resolve_path(path: str | Path) -> Path:
 
 def base_depth_config(cfg: SweepConfig) -> Any:
     """The depth config every trial starts from: ``depth_config`` + ``depth`` overrides."""
-    from dms_ray.train_depth import DepthConfig
+    from dms_ray.depth.config import DepthConfig
 
     path = resolve_path(cfg.depth_config)
     if not path.is_file():

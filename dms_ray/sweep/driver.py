@@ -21,7 +21,13 @@ from dms_ray.data.views_io import MissingViewError
 from dms_ray.sweep.config import GENERATED, ORACLE, SweepConfig, SweepError, base_depth_config
 from dms_ray.sweep.resources import asha_scheduler, max_concurrent, trial_footprint, trial_use_gpu
 from dms_ray.sweep.space import check_params, param_space, trial_label, variants, varying_keys
-from dms_ray.sweep.trial import completed_training, log_outputs, mlflow_client, sweep_trial
+from dms_ray.sweep.trial import (
+    FAILED_METRIC,
+    completed_training,
+    log_outputs,
+    mlflow_client,
+    sweep_trial,
+)
 from dms_ray.sweep.views import (
     check_views,
     generate_missing_views,
@@ -126,9 +132,11 @@ def _short_error(error: Any) -> str:
     return (errs[-1] if errs else lines[-1] if lines else repr(error))[:500]
 
 
-def run_sweep(cfg: SweepConfig, *, tracking_uri: str | None = None,
-              generate_missing: bool = False, compare: bool | None = None) -> SweepResult:
-    """Run the sweep (the plan: :mod:`dms_ray.sweep`); trial failures never raise, a bad setup does."""
+def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
+              compare: bool | None = None) -> SweepResult:
+    """Run the sweep (the plan: :mod:`dms_ray.sweep`); trial failures never raise (they are
+    :attr:`SweepResult.failures`), a bad setup does. MLflow: ``cfg.tracking`` (``tracking_uri``
+    None: ``$MLFLOW_TRACKING_URI``, else SQLite under ``./runs``)."""
     import ray
     from ray import tune
 
@@ -145,7 +153,7 @@ def run_sweep(cfg: SweepConfig, *, tracking_uri: str | None = None,
     rows = variants(cfg.space, base.data.use)
     backbones = list(cfg.space.backbone) or [base.model.backbone]
     check_params(base, cfg.space)
-    uri = tracking.resolve_uri(tracking_uri or cfg.tracking.tracking_uri)
+    uri = tracking.resolve_uri(cfg.tracking.tracking_uri)
 
     train_ids = train_sample_ids(stereo, base.data.train_split)
     if cfg.search == "grid" and cfg.num_samples > 1 and not cfg.space.seeds:
@@ -176,6 +184,14 @@ def run_sweep(cfg: SweepConfig, *, tracking_uri: str | None = None,
     cluster = ray.cluster_resources()
     gpu = trial_use_gpu(base.scaling, cluster)
     mode = "inprocess" if base.scaling.workers == 1 and not gpu else "train"
+    if mode == "train":  # the trial's TorchTrainer workers must fit the nodes (else: a hang)
+        from dms_ray.distributed.cluster import worker_resources
+
+        try:
+            worker_resources(base.scaling.use_gpu, base.scaling.workers,
+                             base.scaling.cpus_per_worker)
+        except ValueError as exc:
+            raise SweepError(f"scaling per trial: {exc}") from exc
     request, trial_cpus, trial_gpus = trial_footprint(mode, cfg.resources, base.scaling, gpu)
     concurrent = max_concurrent(cluster, trial_cpus, trial_gpus, cfg.resources.reserve_cpus,
                                 cfg.resources.max_concurrent)
@@ -195,8 +211,9 @@ def run_sweep(cfg: SweepConfig, *, tracking_uri: str | None = None,
                      "data": str(stereo), "view_source": view_source, "views_dir": views,
                      "generator": generator, "git_revision": git, "trial_mode": mode,
                      "max_concurrent": concurrent}
-    with tracking.start_run(cfg.tracking.experiment, cfg.name, tracking_uri=uri,
-                            params=parent_params, tags={"sweep.role": "parent"}) as parent:
+    with tracking.start_run(cfg.tracking.experiment, cfg.tracking.run_name or cfg.name,
+                            tracking_uri=uri, params=parent_params, tags={"sweep.role": "parent"},
+                            parent_run_id=cfg.tracking.parent_run_id) as parent:
         parent_id = parent.info.run_id
         constants = {
             "depth": to_dict(base), "trials_root": str(run_dir / "trials"),
@@ -258,7 +275,9 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
     """One outcome per trial from the ResultGrid and the nested MLflow runs, each run ended
     and tagged ``sweep.status``: ``finished`` (FINISHED; a trial Tune stopped right after its
     last evaluation gets its artifacts logged here), ``failed`` (FAILED, ``sweep.error``) or
-    ``early_stopped`` (KILLED: ASHA stopped it before its last step)."""
+    ``early_stopped`` (KILLED: ASHA stopped it before its last step). A trial that ended itself
+    failed (a deterministic error, not retried: :mod:`dms_ray.sweep.trial`) is ``failed`` with
+    the error its run was tagged with."""
     client = mlflow_client(tracking_uri)
     exp = client.get_experiment_by_name(experiment)
     runs = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent_id}'",
@@ -271,6 +290,9 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
         label = trial_label(config, varying) if "views" in config else "?"
         error = _short_error(res.error) if res.error is not None else ""
         run = by_trial.get(trial_id)
+        tags = run.data.tags if run is not None else {}
+        if not error and ((res.metrics or {}).get(FAILED_METRIC) or tags.get("sweep.status") == "failed"):
+            error = tags.get("sweep.error") or "failed (see the trial's log)"
         if error:
             status = "failed"
         elif run is None:

@@ -1,4 +1,4 @@
-"""Resources of a sweep: GPUs per trial (the shared rule :func:`dms_ray.cluster.use_gpus`), each
+"""Resources of a sweep: GPUs per trial (the shared rule :func:`dms_ray.distributed.cluster.use_gpus`), each
 trial's Tune request and footprint, how many trials run at once, and the ASHA scheduler."""
 
 from __future__ import annotations
@@ -8,14 +8,14 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from dms_ray.cluster import use_gpus
+from dms_ray.distributed.cluster import use_gpus
 from dms_ray.sweep.config import ResourcesConfig, SchedulerConfig, SweepError
 
 log = logging.getLogger(__name__)
 
 
 def trial_use_gpu(scaling: Any, cluster: Mapping[str, float]) -> bool:
-    """Whether a trial's workers get GPUs: the depth job's rule (:func:`dms_ray.cluster.use_gpus`:
+    """Whether a trial's workers get GPUs: the depth job's rule (:func:`dms_ray.distributed.cluster.use_gpus`:
     only when the cluster has one per worker), its error raised as :class:`SweepError`."""
     try:
         return use_gpus(scaling.use_gpu, scaling.workers, cluster)

@@ -135,7 +135,7 @@ def trial_settings(config: Mapping[str, Any], ctx: Mapping[str, Any], output: st
     checkpoints are taken at evaluations so that each Tune result has a checkpoint to keep as
     the best; in-process CPU trials get ``train.num_threads`` and never touch a GPU.
     """
-    from dms_ray.train_depth import DepthConfig
+    from dms_ray.depth.config import DepthConfig
 
     variant = ctx["variants"][config["views"]]
     changes: dict[str, Any] = {

@@ -1,12 +1,20 @@
 """The trial (runs in a Tune worker process): :func:`sweep_trial`, the function trainable (a
 top-level function so that Tune pickles it by reference to this module), its MLflow logging
-(:class:`MlflowTrainCallback` for TorchTrainer trials) and :class:`BestCheckpoint`."""
+(:class:`MlflowTrainCallback` for TorchTrainer trials) and :class:`BestCheckpoint`.
+
+A trial that fails the same way on every attempt (:data:`DETERMINISTIC`: a plug-in backbone
+that cannot be imported, a config error, missing views or training data) is not handed to
+Tune's retries (``FailureConfig(max_failures)``, meant for lost workers and nodes): the trial
+tags its MLflow run ``sweep.status = failed`` and ``sweep.error``, ends it FAILED and returns;
+its one Tune result is ``{metric: NaN, sweep_failed: 1}`` and the driver lists it as failed.
+Each attempt adds one line to ``TRIAL_DIR/attempts``."""
 
 from __future__ import annotations
 
 import json
 import logging
 import math
+import os
 import shutil
 import time
 from collections.abc import Callable, Mapping
@@ -15,11 +23,22 @@ from typing import Any
 
 from ray.train import UserCallback
 
+from dms_ray.config import ConfigError
+from dms_ray.data.views_io import MissingViewError
+from dms_ray.depth.backbones.common import BackboneError
+from dms_ray.depth.data import DepthDataError, TrainingInputError
+from dms_ray.sweep.config import SweepError
 from dms_ray.sweep.space import trial_settings
 
 log = logging.getLogger(__name__)
 
+#: Failures a retry repeats exactly (same config, same data, same environment): never retried.
+DETERMINISTIC: tuple[type[BaseException], ...] = (
+    ImportError, ConfigError, BackboneError, MissingViewError, SweepError, DepthDataError,
+    TrainingInputError)
 RUN_ID_FILE = "mlflow_run_id"
+ATTEMPTS_FILE = "attempts"
+FAILED_METRIC = "sweep_failed"  # 1 in the one Tune result of a trial that failed deterministically
 BEST_DIR = "best_checkpoint"
 SKIP_METRIC_PREFIXES = ("n_",)
 SKIP_METRICS = ("global_step", "training_iteration")
@@ -109,13 +128,15 @@ def sweep_trial(config: dict[str, Any], context: dict[str, Any]) -> None:
     ``order``), ``varying``, ``trials_root``, ``experiment``, ``tracking_uri``,
     ``parent_run_id``, ``mode`` (``inprocess`` / ``train``), ``threads``, ``metric``,
     ``metric_mode``, ``view_source``, ``generators`` (view -> id), ``git_revision``, ``name``.
-    A retry of the same trial continues its checkpoints and its MLflow run.
+    A retry of the same trial continues its checkpoints and its MLflow run; a
+    :data:`DETERMINISTIC` failure ends the trial failed without a retry (module docstring).
     """
     import torch
     from ray import tune
 
     from dms_ray import tracking
-    from dms_ray.train_depth import train_depth, train_depth_inprocess
+    from dms_ray.depth.loop import train_depth_inprocess
+    from dms_ray.distributed.train_depth import train_depth
 
     ctx = context
     if ctx["mode"] == "inprocess":
@@ -123,20 +144,34 @@ def sweep_trial(config: dict[str, Any], context: dict[str, Any]) -> None:
     trial_id = tune.get_context().get_trial_id()
     trial_dir = Path(ctx["trials_root"]) / trial_id
     trial_dir.mkdir(parents=True, exist_ok=True)
-    settings = trial_settings(config, ctx, trial_dir)
+    with open(trial_dir / ATTEMPTS_FILE, "a") as f:
+        f.write(f"{time.time():.3f} pid {os.getpid()}\n")
+    setup_error: BaseException | None = None
+    try:
+        settings = trial_settings(config, ctx, trial_dir)
+    except DETERMINISTIC as exc:  # recorded in the trial's run below
+        settings, setup_error = None, exc
     run_file = trial_dir / RUN_ID_FILE
     resume_id = run_file.read_text().strip() if run_file.is_file() else None
     uri, metric = ctx["tracking_uri"], ctx["metric"]
     best = BestCheckpoint(trial_dir / BEST_DIR, metric, ctx["metric_mode"])
     # the resolved depth config flattened (``train.lr``, …), then the flat sweep params
-    params = None if resume_id else {**tracking.flat_params(settings.cfg), **settings.params}
-    tags = {"sweep.trial_id": trial_id, "sweep.role": "trial", "sweep.label": settings.label}
-    with tracking.start_run(ctx["experiment"], f"{settings.backbone} {settings.label}",
+    params = None if resume_id or settings is None else {**tracking.flat_params(settings.cfg),
+                                                          **settings.params}
+    label = settings.label if settings is not None else str(config.get("views", "?"))
+    tags = {"sweep.trial_id": trial_id, "sweep.role": "trial", "sweep.label": label}
+    with tracking.start_run(ctx["experiment"], f"{config.get('backbone', '?')} {label}",
                             tracking_uri=uri, params=params, tags=tags,
                             parent_run_id=ctx["parent_run_id"], run_id=resume_id) as run:
         run_id = run.info.run_id
         run_file.write_text(run_id)
         try:
+            if setup_error is not None:
+                raise setup_error
+            if ":" in settings.backbone:  # a plug-in: import it here, before any worker starts
+                from dms_ray.depth.backbones.registry import resolve_plugin
+
+                resolve_plugin(settings.backbone)
             if ctx["mode"] == "inprocess":
                 def report(metrics: dict[str, float], ckpt: Path | None) -> None:
                     step = int(metrics.get("global_step", 0))
@@ -158,6 +193,16 @@ def sweep_trial(config: dict[str, Any], context: dict[str, Any]) -> None:
             mlflow.set_tag("sweep.status", "stopped")
             mlflow.end_run("KILLED")  # the driver decides: completed or stopped early
             raise
+        except DETERMINISTIC as exc:  # a retry would fail the same way: end failed, no retry
+            import mlflow
+
+            error = f"{type(exc).__name__}: {exc}"
+            log.error("trial %s failed (not retried): %s", trial_id, error)
+            mlflow.set_tags({"sweep.status": "failed", "sweep.error": error[:5000]})
+            mlflow.end_run("FAILED")
+            # Tune wants the metric in every result: NaN, which ASHA's cutoffs ignore
+            tune.report({metric: math.nan, FAILED_METRIC: 1.0})
+            return
         log_outputs(mlflow_client(uri), run_id, trial_dir, metric)
         if result.get("global_step") is not None:
             log.info("trial %s done at step %s", trial_id, result["global_step"])

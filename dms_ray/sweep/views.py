@@ -21,7 +21,7 @@ def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Path, str]:
     """(stereo shards, view source): the sweep's, else the depth config's, else a synthetic set
     rendered into ``OUTPUT/data`` (reused when it exists) with its oracle views."""
     from dms_ray.data.shards import part_files
-    from dms_ray.data.synthetic import write_synthetic_shards
+    from dms_ray.data.synthetic_set import write_synthetic_shards
 
     path = cfg.data.path or base.data.path
     views = cfg.data.views or base.data.views or ORACLE
@@ -123,7 +123,7 @@ def generate_missing_views(cfg: SweepConfig, stereo: Path, views_dir: Path,
                            missing: Sequence[ViewSpec], tracking_uri: str) -> Any:
     """One pass of the generation pipeline for the missing views, written to ``views_dir``
     (which must be ``<generate output>/views``, the pipeline's layout)."""
-    from dms_ray.generate import run_generate
+    from dms_ray.distributed.generate import run_generate
 
     if views_dir.name != "views":
         raise SweepError(f"{views_dir}: --generate-missing writes OUTPUT/views of the generation "

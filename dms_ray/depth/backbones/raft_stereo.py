@@ -1,224 +1,162 @@
-"""RAFT-Stereo-style iterative stereo: 1D all-pairs correlation pyramid and a ConvGRU.
+"""RAFT-Stereo: multilevel recurrent field transforms for stereo matching.
 
 Reference: L. Lipson, Z. Teed, J. Deng, "RAFT-Stereo: Multilevel Recurrent Field Transforms for
-Stereo Matching", 3DV 2021 (after Teed & Deng, "RAFT", ECCV 2020).
+Stereo Matching", 3DV 2021 (after Teed & Deng, "RAFT", ECCV 2020); published code
+github.com/princeton-vl/RAFT-Stereo. Own implementation of the published architecture
+(pieces in :mod:`dms_ray.depth.backbones.recurrent`); the default build has ~11.1 M parameters
+like the paper's model.
 
-1. A feature encoder (instance norm, shared by both views) and a context encoder (batch norm,
-   left view only) at 1/4 resolution.
-2. All-pairs correlation along each row, ``C[b, y, x, x'] = <f_l(x), f_r(x')> / sqrt(C)``, pooled
-   along ``x'`` into a pyramid of ``corr_levels`` levels.
-3. Starting from zero disparity, ``iters`` updates: look up the pyramid around ``x - d`` (radius
-   ``corr_radius`` per level), encode correlation and disparity into motion features, update the
-   hidden state with a ConvGRU whose gates get biases from the context, and add a predicted
-   ``delta d``. As in RAFT the disparity is detached between iterations.
-4. Each iterate is upsampled x4 by convex combination of its 3x3 neighbourhood (masks predicted
-   from the hidden state) and clamped to ``[0, max_disp]`` (straight-through gradient).
+1. Feature encoder (instance norm, both views in one batch) to ``1 / 2^n_downsample`` (1/4),
+   ``4 width`` = 256 channels. Context encoder (batch norm, left view only) giving a hidden state
+   (``tanh``) and a context (``ReLU``) per GRU level at 1/4, 1/8, 1/16; the context is turned once
+   into the three gate biases of each level's ConvGRU. ``shared_backbone`` (the real-time model):
+   one trunk for both, matching features from a residual block + 3x3 conv on it.
+2. All-pairs correlation along each row, ``<f_l(x), f_r(x')> / sqrt(C)``, average-pooled along
+   ``x'`` into ``corr_levels`` (4) levels, looked up with radius ``corr_radius`` (4) around
+   ``x - d``.
+3. From ``d = 0``, ``iters`` updates (22 in training, ``test_iters`` = 32 in eval mode): motion
+   features from the lookup and ``d``; the multilevel GRUs (``n_gru_layers`` = 3: 1/16 and 1/8
+   GRUs see the pooled finer and the upsampled coarser hidden states); ``d += delta d`` from the
+   1/4 state. ``slow_fast``: the coarser GRUs run one (1/8) and two (1/16) extra times per
+   iteration. ``d`` is detached between iterations (as in RAFT).
+4. Every iterate is upsampled by RAFT's convex combination of its 3x3 neighbourhood (masks from
+   the finest hidden state, scaled by 0.25) and clamped to ``[0, max_disp]`` (straight-through
+   gradient). Eval mode upsamples only the last iterate.
 
-Simplification against the paper: a single GRU at 1/4 (the paper's multilevel GRUs at
-1/4, 1/8, 1/16 are replaced by one level, as in its real-time variant's spirit). Pyramid
-lookups map a level-0 position ``x`` to ``(x - (2^l - 1) / 2) / 2^l`` on level ``l``: the exact
-centre of the pooled cells (RAFT uses ``x / 2^l``).
+Differences from the published code, all small: the disparity is carried as a positive
+``d`` (the code carries the flow ``-d`` plus an always-zero vertical channel: the motion encoder
+and the head here have 1 channel where the code has 2); correlation pyramid levels are sampled at
+the exact centres of their pooled cells, ``(x - (2^l - 1) / 2) / 2^l`` (the code uses
+``x / 2^l``, a quarter-cell shift); context heads of GRU levels that are not used are not built;
+outputs are clamped to ``max_disp``.
 """
 
 from __future__ import annotations
 
-import math
-
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dms_ray.depth.backbones.common import (
-    ResBlock,
+    BackboneError,
     check_common_args,
     check_pair,
     clamp_disp,
-    conv_norm_act,
     disp_output,
+)
+from dms_ray.depth.backbones.recurrent import (
+    ContextEncoder,
+    CorrPyramid1D,
+    FeatureEncoder,
+    MultiLevelUpdate,
+    ResidualBlock,
+    convex_upsample,
 )
 from dms_ray.depth.backbones.registry import register
 
-FACTOR = 4  # the GRU works at 1/4
+__all__ = ["RAFTStereo", "CorrPyramid1D", "convex_upsample"]
+
+REALTIME = {"shared_backbone": True, "n_downsample": 3, "n_gru_layers": 2, "slow_fast": True,
+            "test_iters": 7}
 
 
-class Encoder(nn.Module):
-    """RAFT basic encoder: 7x7 stride-2 stem, residual stages (w, 1.5w, 2w), 1x1 head; to 1/4."""
-
-    def __init__(self, width: int, out_ch: int, norm: str) -> None:
-        super().__init__()
-        w1, w2, w3 = width, (3 * width) // 2, 2 * width
-        self.net = nn.Sequential(
-            conv_norm_act(3, w1, 7, stride=2, norm=norm),  # 1/2
-            ResBlock(w1, w1, norm=norm), ResBlock(w1, w1, norm=norm),
-            ResBlock(w1, w2, stride=2, norm=norm), ResBlock(w2, w2, norm=norm),  # 1/4
-            ResBlock(w2, w3, norm=norm), ResBlock(w3, w3, norm=norm),
-            nn.Conv2d(w3, out_ch, 1),
-        )
-
-    def forward(self, image: Tensor) -> Tensor:
-        return self.net(image)
-
-
-class CorrPyramid1D:
-    """All-pairs row correlation ``[B*h*w, 1, 1, w']`` and its pooled levels (section 3.2)."""
-
-    def __init__(self, fl: Tensor, fr: Tensor, num_levels: int, radius: int) -> None:
-        b, c, h, w = fl.shape
-        with torch.autocast(fl.device.type, enabled=False):  # correlation in fp32 (RAFT)
-            corr = torch.einsum("bchx,bchv->bhxv", fl.float(), fr.float()) / math.sqrt(c)
-        # corr: [B, h, w, w']
-        corr = corr.reshape(b * h * w, 1, 1, w)
-        self.levels = [corr]
-        for _ in range(num_levels - 1):
-            if self.levels[-1].shape[-1] < 2:
-                break
-            self.levels.append(F.avg_pool2d(self.levels[-1], (1, 2), stride=(1, 2)))
-        self.radius = radius
-        self.shape = (b, h, w)
-
-    @property
-    def out_channels(self) -> int:
-        return len(self.levels) * (2 * self.radius + 1)
-
-    def lookup(self, disp: Tensor) -> Tensor:
-        """Correlation around ``x - disp``: ``[B, 1, h, w]`` (px at 1/4) ->
-        ``[B, L (2r + 1), h, w]``, linear interpolation, zeros outside the row."""
-        b, h, w = self.shape
-        x = torch.arange(w, device=disp.device, dtype=disp.dtype).view(1, 1, 1, w)
-        target = (x - disp).permute(0, 2, 3, 1).reshape(b * h * w, 1, 1, 1)  # [BHW, 1, 1, 1]
-        offsets = torch.arange(-self.radius, self.radius + 1, device=disp.device,
-                               dtype=disp.dtype).view(1, 1, -1, 1)
-        samples = []
-        target = target.float()
-        for level, corr in enumerate(self.levels):
-            scale = 2 ** level
-            pos = (target - (scale - 1) / 2) / scale + offsets  # [BHW, 1, 2r+1, 1] level px
-            samples.append(sample_1d(corr, pos))  # [BHW, 2r+1]
-        out = torch.cat(samples, dim=1)  # [BHW, L (2r+1)]
-        return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
-
-
-def sample_1d(row: Tensor, pos: Tensor) -> Tensor:
-    """Linear interpolation of ``row`` ``[N, 1, 1, w]`` at pixel positions ``pos``
-    ``[N, 1, K, 1]`` (centres at integers, zeros outside) -> ``[N, K]``."""
-    width = row.shape[-1]
-    x_norm = (2 * pos + 1) / width - 1  # align_corners=False normalisation
-    grid = torch.cat([x_norm, torch.zeros_like(x_norm)], dim=-1)  # [N, 1, K, 2]
-    out = F.grid_sample(row, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return out.view(out.shape[0], -1)
-
-
-class ConvGRU(nn.Module):
-    """Convolutional GRU with context biases on the gates (RAFT-Stereo section 3.3)."""
-
-    def __init__(self, hidden: int, inp: int) -> None:
-        super().__init__()
-        self.convz = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
-        self.convr = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
-        self.convq = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
-
-    def forward(self, h: Tensor, x: Tensor, cz: Tensor, cr: Tensor, cq: Tensor) -> Tensor:
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx) + cz)
-        r = torch.sigmoid(self.convr(hx) + cr)
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)
-        return (1 - z) * h + z * q
-
-
-class MotionEncoder(nn.Module):
-    """Correlation features + disparity -> motion features (+ the disparity itself)."""
-
-    def __init__(self, corr_ch: int, width: int) -> None:
-        super().__init__()
-        self.corr = nn.Sequential(nn.Conv2d(corr_ch, 2 * width, 1), nn.ReLU(inplace=True),
-                                  nn.Conv2d(2 * width, width, 3, padding=1),
-                                  nn.ReLU(inplace=True))
-        self.disp = nn.Sequential(nn.Conv2d(1, width, 7, padding=3), nn.ReLU(inplace=True),
-                                  nn.Conv2d(width, width // 2, 3, padding=1),
-                                  nn.ReLU(inplace=True))
-        self.out = nn.Sequential(nn.Conv2d(width + width // 2, 2 * width - 1, 3, padding=1),
-                                 nn.ReLU(inplace=True))
-        self.out_channels = 2 * width
-
-    def forward(self, corr: Tensor, disp_norm: Tensor) -> Tensor:
-        feats = torch.cat([self.corr(corr), self.disp(disp_norm)], dim=1)
-        return torch.cat([self.out(feats), disp_norm], dim=1)  # [B, 2 width, h, w]
-
-
-def convex_upsample(disp: Tensor, mask: Tensor, factor: int) -> Tensor:
-    """RAFT convex upsampling: ``disp`` ``[B, 1, h, w]`` (px at 1/factor), ``mask``
-    ``[B, 9 f^2, h, w]`` logits -> ``[B, 1, f h, f w]`` px at full resolution."""
-    b, _, h, w = disp.shape
-    weights = torch.softmax(mask.view(b, 1, 9, factor, factor, h, w), dim=2)
-    patches = F.unfold(factor * disp, 3, padding=1).view(b, 1, 9, 1, 1, h, w)
-    up = (weights * patches).sum(dim=2)  # [B, 1, f, f, h, w]
-    return up.permute(0, 1, 4, 2, 5, 3).reshape(b, 1, factor * h, factor * w)
-
-
-@register("raft_stereo", tiny={"width": 8, "iters": 3, "corr_levels": 2, "corr_radius": 2,
-                               "max_disp": 32})
+@register("raft_stereo",
+          tiny={"width": 8, "iters": 3, "test_iters": 3, "corr_levels": 2, "corr_radius": 2,
+                "max_disp": 32},
+          presets={"realtime": REALTIME})
 class RAFTStereo(nn.Module):
-    """RAFT-Stereo-style network (Lipson et al. 2021); see the module docstring.
+    """RAFT-Stereo (Lipson et al. 2021); see the module docstring.
 
     Args:
         max_disp: outputs are clamped to ``[0, max_disp]`` px at input resolution.
-        width: encoder base channels (paper: 64); features 4 x width, hidden and context
-            2 x width each.
-        iters: GRU iterations in ``forward`` (paper: 22 at test, 16 in training).
-        corr_levels, corr_radius: correlation pyramid levels (paper: 4) and lookup radius (4).
+        width: encoder base channels (paper: 64); stages ``w, 1.5 w, 2 w``, matching features
+            ``4 w``, hidden state and context ``2 w`` per level, motion features ``2 w``.
+        iters: GRU iterations in training mode (paper: 22); ``test_iters`` in eval mode (32).
+        n_gru_layers: GRU levels 1..3 (at 1/4, 1/8, 1/16; paper: 3).
+        n_downsample: the GRU resolution is ``1 / 2^n_downsample`` (paper: 2; real-time: 3).
+        corr_levels, corr_radius: correlation pyramid levels (4) and lookup radius (4).
+        slow_fast: run the coarser GRUs more often (real-time model).
+        shared_backbone: one encoder trunk for context and matching features (real-time).
+        context_norm: norm of the context encoder (``"batch"``; also instance, group, None).
+
+    Preset ``"realtime"`` (``build_backbone("raft_stereo", preset="realtime")``): shared backbone,
+    ``n_downsample=3``, 2 GRU levels, slow-fast, 7 iterations at test time, as the paper's
+    real-time model.
     """
 
     is_stereo = True
 
-    def __init__(self, max_disp: float = 192, width: int = 64, iters: int = 12,
-                 corr_levels: int = 4, corr_radius: int = 4) -> None:
+    def __init__(self, max_disp: float = 192, width: int = 64, iters: int = 22,
+                 test_iters: int = 32, n_gru_layers: int = 3, n_downsample: int = 2,
+                 corr_levels: int = 4, corr_radius: int = 4, slow_fast: bool = False,
+                 shared_backbone: bool = False, context_norm: str | None = "batch") -> None:
         super().__init__()
         check_common_args("raft_stereo", max_disp, width, min_width=2)
-        if iters < 1 or corr_levels < 1 or corr_radius < 0:
-            raise ValueError(f"raft_stereo: need iters >= 1, corr_levels >= 1, corr_radius "
-                             f">= 0; got {iters}, {corr_levels}, {corr_radius}")
+        if iters < 1 or test_iters < 1 or corr_levels < 1 or corr_radius < 0:
+            raise BackboneError(f"raft_stereo: need iters, test_iters, corr_levels >= 1 and "
+                                f"corr_radius >= 0; got {iters}, {test_iters}, {corr_levels}, "
+                                f"{corr_radius}")
+        if n_gru_layers not in (1, 2, 3) or n_downsample not in (2, 3):
+            raise BackboneError(f"raft_stereo: n_gru_layers must be 1..3 and n_downsample 2 or "
+                                f"3; got {n_gru_layers}, {n_downsample}")
         self.max_disp = float(max_disp)
-        self.width, self.iters = width, iters
+        self.width, self.iters, self.test_iters = width, iters, test_iters
+        self.n_gru_layers, self.factor = n_gru_layers, 2 ** n_downsample
         self.corr_levels, self.corr_radius = corr_levels, corr_radius
-        self.hidden = 2 * width
-        self.fnet = Encoder(width, 4 * width, norm="instance")
-        self.cnet = Encoder(width, 2 * self.hidden, norm="batch")  # hidden init + context
-        self.context_gates = nn.Conv2d(self.hidden, 3 * self.hidden, 3, padding=1)
+        self.slow_fast, self.shared_backbone = slow_fast, shared_backbone
+        hidden = self.hidden = 2 * width
+        self.cnet = ContextEncoder(width, [hidden, hidden], context_norm, n_downsample,
+                                   n_gru_layers)
+        if shared_backbone:
+            self.fnet_head = nn.Sequential(ResidualBlock(2 * width, 2 * width, "instance"),
+                                           nn.Conv2d(2 * width, 4 * width, 3, padding=1))
+        else:
+            self.fnet = FeatureEncoder(width, 4 * width, "instance", n_downsample)
+        self.context_zqr = nn.ModuleList([nn.Conv2d(hidden, 3 * hidden, 3, padding=1)
+                                          for _ in range(n_gru_layers)])
         corr_ch = corr_levels * (2 * corr_radius + 1)
-        self.motion = MotionEncoder(corr_ch, self.hidden)
-        self.gru = ConvGRU(self.hidden, self.motion.out_channels)
-        self.disp_head = nn.Sequential(nn.Conv2d(self.hidden, self.hidden, 3, padding=1),
+        self.update = MultiLevelUpdate(hidden, corr_ch, width, n_gru_layers, 4 * width)
+        self.mask_head = nn.Sequential(nn.Conv2d(hidden, 4 * width, 3, padding=1),
                                        nn.ReLU(inplace=True),
-                                       nn.Conv2d(self.hidden, 1, 3, padding=1))
-        self.mask_head = nn.Sequential(nn.Conv2d(self.hidden, 2 * self.hidden, 3, padding=1),
-                                       nn.ReLU(inplace=True),
-                                       nn.Conv2d(2 * self.hidden, 9 * FACTOR ** 2, 1))
+                                       nn.Conv2d(4 * width, 9 * self.factor ** 2, 1))
+
+    def encode(self, left: Tensor, right: Tensor
+               ) -> tuple[Tensor, Tensor, list[Tensor], list[list[Tensor]]]:
+        """Images in [-1, 1] -> matching features of both views, initial hidden states and the
+        gate biases per GRU level."""
+        b = left.shape[0]
+        if self.shared_backbone:
+            levels, trunk = self.cnet(torch.cat([left, right], 0), dual=True)
+            fmaps = self.fnet_head(trunk)
+        else:
+            levels, _ = self.cnet(left)
+            fmaps = self.fnet(torch.cat([left, right], 0))
+        net = [torch.tanh(lv[0]) for lv in levels]
+        context = [list(conv(torch.relu(lv[1])).chunk(3, dim=1))
+                   for conv, lv in zip(self.context_zqr, levels, strict=True)]
+        return fmaps[:b], fmaps[b:], net, context
 
     def forward(self, left: Tensor, right: Tensor, iters: int | None = None) -> dict:
-        """``left``, ``right`` ``[B, 3, H, W]`` in [0, 1] -> the contract dict;
-        ``disp_iters`` holds every upsampled iterate."""
+        """``left``, ``right`` ``[B, 3, H, W]`` in [0, 1] -> the contract dict. ``disp_iters``
+        holds every upsampled iterate in training mode, the last one in eval mode."""
         check_pair(left, right, "raft_stereo")
-        iters = self.iters if iters is None else iters
-        # 1. encoders (RAFT normalises to [-1, 1])
-        fmaps = self.fnet(torch.cat([left, right], 0) * 2 - 1)
-        b = left.shape[0]
-        fl, fr = fmaps[:b], fmaps[b:]  # [B, 4w, H/4, W/4]
-        ctx = self.cnet(left * 2 - 1)  # [B, 2 hidden, H/4, W/4]
-        h = torch.tanh(ctx[:, : self.hidden])
-        inp = torch.relu(ctx[:, self.hidden:])
-        cz, cr, cq = self.context_gates(inp).chunk(3, dim=1)
-        # 2. correlation pyramid
+        if iters is None:
+            iters = self.iters if self.training else self.test_iters
+        fl, fr, net, context = self.encode(left * 2 - 1, right * 2 - 1)
         pyramid = CorrPyramid1D(fl, fr, self.corr_levels, self.corr_radius)
-        # 3.-4. iterations
-        max4 = self.max_disp / FACTOR
-        disp = fl.new_zeros(b, 1, fl.shape[2], fl.shape[3])  # px at 1/4
+        n = self.n_gru_layers
+        disp = fl.new_zeros(fl.shape[0], 1, fl.shape[2], fl.shape[3])  # px at 1/factor
         iterates = []
-        for _ in range(iters):
+        for itr in range(iters):
             disp = disp.detach()
             corr = pyramid.lookup(disp)  # [B, L (2r+1), h, w]
-            motion = self.motion(corr, disp / max4)
-            h = self.gru(h, motion, cz, cr, cq)
-            disp = disp + self.disp_head(h)
-            up = convex_upsample(disp, 0.25 * self.mask_head(h), FACTOR)
+            if self.slow_fast and n == 3:
+                net, _ = self.update(net, context, level0=False, level1=False, update=False)
+            if self.slow_fast and n >= 2:
+                net, _ = self.update(net, context, level0=False, level2=n == 3, update=False)
+            net, delta = self.update(net, context, corr, disp)
+            disp = disp + delta
+            if not self.training and itr < iters - 1:
+                continue
+            up = convex_upsample(disp, 0.25 * self.mask_head(net[0]), self.factor)
             iterates.append(clamp_disp(up, self.max_disp))
         return disp_output(iterates[-1], [iterates[-1]], iterates)

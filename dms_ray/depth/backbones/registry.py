@@ -7,6 +7,7 @@ output contract every builder's network follows.
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
@@ -21,6 +22,8 @@ B = TypeVar("B", bound=Callable[..., Any])
 BACKBONES: dict[str, Builder] = {}
 #: Keyword arguments of a tiny configuration per registered name (tests, debug configs).
 TINY_KWARGS: dict[str, dict[str, Any]] = {}
+#: Named presets per registered name (``"tiny"`` always; e.g. RAFT-Stereo's ``"realtime"``).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {}
 
 
 class UnknownBackboneError(BackboneError):
@@ -31,11 +34,14 @@ class PluginError(BackboneError):
     """A ``module:callable`` plug-in cannot be imported, found, called, or is not a Module."""
 
 
-def register(name: str, *, tiny: Mapping[str, Any] | None = None) -> Callable[[B], B]:
+def register(name: str, *, tiny: Mapping[str, Any] | None = None,
+             presets: Mapping[str, Mapping[str, Any]] | None = None) -> Callable[[B], B]:
     """Class/function decorator: register a builder under ``name``.
 
     ``tiny``: keyword arguments of a small configuration that trains a step at 64x128 on CPU in
-    well under a second (what the tests and debug configs use).
+    well under a second (what the tests and debug configs use); it is also the preset
+    ``"tiny"``. ``presets``: further named configurations, ``build_backbone(name,
+    preset="realtime")``.
     """
     if not name or ":" in name:
         raise BackboneError(f"backbone name {name!r} must be non-empty and contain no ':'")
@@ -46,6 +52,8 @@ def register(name: str, *, tiny: Mapping[str, Any] | None = None) -> Callable[[B
                                 f"({BACKBONES[name].__module__}.{BACKBONES[name].__name__})")
         BACKBONES[name] = builder
         TINY_KWARGS[name] = dict(tiny or {})
+        PRESETS[name] = {"tiny": TINY_KWARGS[name],
+                         **{k: dict(v) for k, v in (presets or {}).items()}}
         return builder
 
     return decorator
@@ -61,6 +69,23 @@ def tiny_kwargs(name: str) -> dict[str, Any]:
     if name not in BACKBONES:
         raise UnknownBackboneError(_unknown_message(name))
     return dict(TINY_KWARGS[name])
+
+
+def list_presets(name: str) -> list[str]:
+    """Sorted preset names of a registered backbone (always includes ``"tiny"``)."""
+    if name not in BACKBONES:
+        raise UnknownBackboneError(_unknown_message(name))
+    return sorted(PRESETS[name])
+
+
+def preset_kwargs(name: str, preset: str) -> dict[str, Any]:
+    """A copy of the keyword arguments of ``preset`` of ``name``."""
+    if name not in BACKBONES:
+        raise UnknownBackboneError(_unknown_message(name))
+    if preset not in PRESETS[name]:
+        raise BackboneError(f"backbone {name!r} has no preset {preset!r}; presets: "
+                            f"{', '.join(sorted(PRESETS[name]))}")
+    return dict(PRESETS[name][preset])
 
 
 def _unknown_message(name: str) -> str:
@@ -92,17 +117,28 @@ def resolve_plugin(path: str) -> Builder:
     return obj
 
 
-def build_backbone(name: str, **kwargs: Any) -> nn.Module:
+def build_backbone(name: str, *, preset: str | None = None,
+                   init_weights: str | os.PathLike | None = None, **kwargs: Any) -> nn.Module:
     """Build a registered backbone, or a plug-in named ``"package.module:callable"``.
 
     ``kwargs`` go to the builder (``max_disp``, ``width`` and each net's own options).
+    ``preset``: start from a registered preset (``"tiny"``, or e.g. ``"realtime"`` for
+    RAFT-Stereo, see :func:`list_presets`); ``kwargs`` override its entries.
+    ``init_weights``: path of a local state dict (``.pt`` / ``.pth`` / ``.safetensors``) loaded
+    into the built network (:func:`~dms_ray.depth.backbones.weights.load_init_weights`; nothing
+    is downloaded).
     A plug-in's network may return the contract dictionary or a bare ``[B, 1, H, W]`` disparity
     tensor (:func:`run_backbone` wraps it); it is stereo unless it sets ``is_stereo = False``.
     """
     if ":" in name:
+        if preset is not None:
+            raise PluginError(f"plug-in backbone {name!r}: presets exist only for registered "
+                              f"backbones (got preset={preset!r})")
         builder = resolve_plugin(name)
     elif name in BACKBONES:
         builder = BACKBONES[name]
+        if preset is not None:
+            kwargs = {**preset_kwargs(name, preset), **kwargs}
     else:
         raise UnknownBackboneError(_unknown_message(name))
     try:
@@ -113,6 +149,10 @@ def build_backbone(name: str, **kwargs: Any) -> nn.Module:
     if not isinstance(net, nn.Module):
         raise PluginError(f"backbone {name!r}: the builder returned a {type(net).__name__}, "
                           f"not a torch.nn.Module")
+    if init_weights is not None:
+        from dms_ray.depth.backbones.weights import load_init_weights
+
+        load_init_weights(net, init_weights)
     return net
 
 

@@ -1,0 +1,62 @@
+"""What a job was given as input: stereo shards, a bundled sample name, or a dataset folder.
+
+:func:`detect_dataset` names the kind, :func:`list_shard_input` lists shard files and their
+sample ids (an unreadable file becomes an error row, never a crash), and
+:func:`bundled_sample_shards` writes a bundled sample set as shards once and reuses them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from dms_ray.data.shards import ShardError, part_files
+
+LAYOUT_NAMES = "kitti2012, kitti2015, kitti_raw, flyingthings3d, sintel, middlebury2014"
+
+
+def detect_dataset(input_path: str) -> str:
+    """``auto``: Parquet files -> shards; a bundled sample name -> sample; ``left/`` + ``right/``
+    folders -> the generic layout. Anything else needs ``--dataset``."""
+    from dms_ray.data.sample import SAMPLE_DATASETS
+
+    path = Path(input_path)
+    if path.is_file() and path.suffix == ".parquet" or path.is_dir() and part_files(path):
+        return "shards"
+    if not path.exists() and input_path.lower() in SAMPLE_DATASETS:
+        return "sample"
+    if (path / "left").is_dir() and (path / "right").is_dir():
+        return "generic"
+    if not path.exists():
+        names = ", ".join(SAMPLE_DATASETS)
+        raise FileNotFoundError(f"{path}: input not found (nor a bundled sample: {names})")
+    raise ValueError(f"{path}: no Parquet shards and no left/ + right/ folders; name the layout "
+                     f"with --dataset ({LAYOUT_NAMES})")
+
+
+def list_shard_input(path: Path) -> tuple[list[Path], list[str], list[dict[str, str]]]:
+    """Readable part files, their sample ids, and one error row per unreadable file."""
+    files, ids, errors = [], [], []
+    for f in part_files(path):
+        try:
+            ids.extend(pq.read_table(f, columns=["sample_id"]).column("sample_id").to_pylist())
+            files.append(f)
+        except Exception as exc:  # pyarrow raises several types for a corrupt file
+            errors.append({"sample_id": str(f), "stage": "read",
+                           "message": f"{f}: unreadable Parquet shard: {exc}"})
+    if not files and not errors:
+        raise ShardError(f"{path}: no .parquet shard files")
+    return files, ids, errors
+
+
+def bundled_sample_shards(name: str, folder: Path) -> Path:
+    """Shards of a bundled sample set (``dms_ray.data.sample``), written once and reused."""
+    from dms_ray.data.sample import sample_dataset
+    from dms_ray.data.shards import write_stereo_shards
+
+    if not (folder.is_dir() and part_files(folder)):
+        samples = sample_dataset(name)
+        extra = sorted({v for s in samples for v in (s.views or {})})  # rendered GT views
+        write_stereo_shards(samples, folder, overwrite=True, extra_views=extra)
+    return folder

@@ -1,0 +1,59 @@
+"""Row builders shared by every job that writes or moves samples as Arrow rows.
+
+- :func:`view_row`: one generated-view row (the generated-view **contract** of
+  ``docs/DESIGN.md``), used by the generation job, the reproduction and the oracle-view writer.
+- :func:`raw_row` / :func:`sample_from_raw`: a decoded stereo sample as raw uint8 bytes, the form
+  in which the generation job moves samples between its decode tasks and its actors (decoding
+  PNG once, in a CPU task, not on the GPU actor); :func:`error_row` stands for a sample that
+  could not be decoded.
+
+Stereo shard rows are decoded by :func:`dms_ray.data.shards.decode_sample` (the one decoder).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from dms_ray.data.shards import StereoSample
+
+RAW_SCHEMA = pa.schema([
+    ("sample_id", pa.string()), ("views_todo", pa.string()), ("error", pa.string()),
+    ("height", pa.int32()), ("width", pa.int32()), ("left", pa.binary()), ("right", pa.binary()),
+    ("disp_left", pa.binary()),
+])
+
+
+def view_row(sample_id: str, view: str, position: float, image_png: bytes, height: int, width: int,
+             generator: str, steps: int, scheduler: str, seed: int, params_key: str) -> dict[str, Any]:
+    """One row of a generated-view folder (``dms_ray.data.shards.VIEW_SCHEMA``)."""
+    return {"sample_id": sample_id, "view": view, "position": float(position), "image": image_png,
+            "height": int(height), "width": int(width), "generator": generator, "steps": int(steps),
+            "scheduler": scheduler, "seed": int(seed), "params_key": params_key}
+
+
+def raw_row(sample: StereoSample, views_todo: str) -> dict[str, Any]:
+    """``sample`` as raw bytes plus the comma-separated views still to generate for it."""
+    return {
+        "sample_id": sample.sample_id, "views_todo": views_todo, "error": "",
+        "height": sample.height, "width": sample.width,
+        "left": sample.left.tobytes(), "right": sample.right.tobytes(),
+        "disp_left": None if sample.disp_left is None else sample.disp_left.astype("<f4").tobytes(),
+    }
+
+
+def error_row(sample_id: str, views_todo: str, message: str) -> dict[str, Any]:
+    """A sample that could not be decoded: travels with its message to the status table."""
+    return {"sample_id": sample_id, "views_todo": views_todo, "error": message, "height": 0,
+            "width": 0, "left": b"", "right": b"", "disp_left": None}
+
+
+def sample_from_raw(row: dict[str, Any]) -> StereoSample:
+    """Inverse of :func:`raw_row` (arrays are views of the row's bytes, read-only)."""
+    h, w = int(row["height"]), int(row["width"])
+    left = np.frombuffer(row["left"], np.uint8).reshape(h, w, 3)
+    right = np.frombuffer(row["right"], np.uint8).reshape(h, w, 3)
+    disp = None if row["disp_left"] is None else np.frombuffer(row["disp_left"], "<f4").reshape(h, w)
+    return StereoSample(str(row["sample_id"]), left, right, disp)

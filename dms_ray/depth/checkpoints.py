@@ -1,0 +1,117 @@
+"""Stage-2 checkpoints: one folder holding ``state.pt`` (model, optimizer, scheduler, scaler) and
+``meta.json`` (``global_step``, backbone, views, the MLflow run id, …), plain torch.
+
+The same folder is what Ray Train stores (``ray.train.Checkpoint.from_directory``) and what the
+in-process runner keeps under ``OUTPUT/checkpoints`` (:class:`LocalCheckpoints`). It is written
+in a staging folder inside the output first (:mod:`dms_ray.staging`; :func:`sweep_leftovers`
+removes what a killed run left). ``state.pt`` holds tensors and plain values only and is read
+with ``torch.load(weights_only=True)``: a file that would unpickle anything else is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+from pathlib import Path
+
+import torch
+
+from dms_ray.depth.config import DepthConfig
+from dms_ray.depth.step import StepState
+from dms_ray.staging import commit_folder, sweep_staging
+from dms_ray.torch_utils import unwrap
+
+STATE_FILE = "state.pt"
+META_FILE = "meta.json"
+
+
+class UnsafeCheckpointError(ValueError):
+    """A ``state.pt`` holding pickled objects other than tensors and plain values."""
+
+
+def load_state_file(path: Path) -> dict:
+    """``torch.load(path, weights_only=True)``; a refused unpickling names the file."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UnsafeCheckpointError(
+            f"{path}: refused to load: it holds pickled objects other than tensors and plain "
+            f"values (torch.load weights_only=True: {first})") from exc
+
+
+def write_checkpoint(folder: Path, model: torch.nn.Module, state: StepState, cfg: DepthConfig
+                     ) -> Path:
+    """``state.pt`` (model, optimizer, scheduler, scaler) + ``meta.json`` (global_step, …)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({
+        "model": unwrap(model).state_dict(),
+        "optimizer": state.optimizer.state_dict(),
+        "scheduler": state.scheduler.state_dict() if state.scheduler is not None else None,
+        "scaler": state.scaler.state_dict() if state.scaler is not None else None,
+    }, folder / STATE_FILE)
+    meta = {"global_step": state.global_step, "backbone": cfg.model.backbone,
+            "views": [s.name for s in cfg.view_specs], **state.extra}
+    (folder / META_FILE).write_text(json.dumps(meta, indent=2))
+    return folder
+
+
+def read_checkpoint(folder: Path, model: torch.nn.Module, state: StepState) -> None:
+    """Load what :func:`write_checkpoint` wrote into ``model`` and ``state``."""
+    blob = load_state_file(Path(folder) / STATE_FILE)
+    unwrap(model).load_state_dict(blob["model"])
+    state.optimizer.load_state_dict(blob["optimizer"])
+    if state.scheduler is not None and blob.get("scheduler") is not None:
+        state.scheduler.load_state_dict(blob["scheduler"])
+    if state.scaler is not None and blob.get("scaler") is not None:
+        state.scaler.load_state_dict(blob["scaler"])
+    meta = json.loads((folder / META_FILE).read_text())
+    state.global_step = int(meta["global_step"])
+    state.extra = {k: v for k, v in meta.items() if k not in ("global_step", "backbone", "views")}
+
+
+def checkpoint_step(folder: str | Path) -> int:
+    """The ``global_step`` a checkpoint folder was written at."""
+    return int(json.loads((Path(folder) / META_FILE).read_text())["global_step"])
+
+
+def checkpoint_roots(cfg: DepthConfig) -> tuple[Path, Path]:
+    """Where the in-process runner and Ray Train keep this run's checkpoints (and stage them)."""
+    out = Path(cfg.output).expanduser().resolve()
+    return out / "checkpoints", out / "ray" / cfg.name
+
+
+def sweep_leftovers(cfg: DepthConfig) -> list[Path]:
+    """Remove the half-written checkpoint folders a killed run of ``cfg`` left (logged)."""
+    return sweep_staging(*checkpoint_roots(cfg))
+
+
+class LocalCheckpoints:
+    """In-process checkpoints: ``OUTPUT/checkpoints/checkpoint_NNNNNNNN`` (last ``keep``)."""
+
+    def __init__(self, root: Path, keep: int) -> None:
+        self.root = root
+        self.keep = keep
+
+    def all(self) -> list[Path]:
+        if not self.root.is_dir():
+            return []
+        return sorted(p for p in self.root.glob("checkpoint_*") if (p / META_FILE).is_file())
+
+    def latest(self) -> Path | None:
+        found = self.all()
+        return found[-1] if found else None
+
+    def commit(self, staged: Path) -> Path:
+        """Move a written checkpoint folder into place atomically; prune old ones."""
+        final = commit_folder(staged, self.root / f"checkpoint_{checkpoint_step(staged):08d}")
+        for old in self.all()[: -self.keep]:
+            shutil.rmtree(old)
+        return final
+
+
+__all__ = [
+    "META_FILE", "STATE_FILE", "LocalCheckpoints", "UnsafeCheckpointError", "checkpoint_roots",
+    "checkpoint_step", "load_state_file", "read_checkpoint", "sweep_leftovers", "write_checkpoint",
+]

@@ -1,0 +1,342 @@
+"""The stage-2 training loop (plain torch) and the in-process runner.
+
+:func:`fit` trains on one worker from an endless iterator of row batches and hands its results
+through a :class:`TrainContext`: its rank, world size and device, how the model is wrapped
+(DDP) and where ``report(metrics, checkpoint_dir)`` goes. It knows nothing of Ray:
+:func:`train_depth_inprocess` runs it in this process (:class:`LocalContext`: one worker,
+checkpoints under ``OUTPUT/checkpoints``; the sweep's CPU trials use it and forward each report
+to Tune), and :mod:`dms_ray.distributed.train_depth` runs it on every Ray Train worker.
+
+Both runners first check the inputs (:func:`dms_ray.depth.data.load_tables`: a missing view is
+a ``MissingViewError`` before anything starts), resolve the config (:func:`prepare`) and write
+``OUTPUT/config.yaml``; re-running the same command resumes from the last checkpoint
+(``global_step`` and the MLflow run continue). Rank 0 evaluates the val split, logs to MLflow
+(flat params, ``loss``/``lr``, ``epe_*``/``px3_*``/``d1_*``, pictures) and writes
+``OUTPUT/result.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from dms_ray import tracking
+from dms_ray.config import dump_yaml, to_dict
+from dms_ray.data.shards import atomic_write_bytes
+from dms_ray.depth.backbones import build_backbone, is_stereo, tiny_kwargs
+from dms_ray.depth.batch import collate, move_batch, random_crop
+from dms_ray.depth.checkpoints import (
+    LocalCheckpoints,
+    checkpoint_step,
+    read_checkpoint,
+    sweep_leftovers,
+    write_checkpoint,
+)
+from dms_ray.depth.config import ORACLE, DepthConfig
+from dms_ray.depth.data import (
+    DepthDataError,
+    Example,
+    Rows,
+    decode_example,
+    decode_val,
+    load_tables,
+    table_batches,
+    view_columns,
+)
+from dms_ray.depth.evaluation import eval_and_pictures
+from dms_ray.depth.step import StepState, autocast_dtype, cosine_schedule, make_scaler, train_step
+from dms_ray.staging import staging_folder
+
+log = logging.getLogger(__name__)
+
+RESULT_FILE = "result.json"
+
+
+class ReportFn(Protocol):
+    """``report(metrics, checkpoint_dir)``: called on every rank at each evaluation /
+    checkpoint step (the same steps everywhere); rank 0 passes a freshly written checkpoint
+    folder (or None) and the callee owns it afterwards."""
+
+    def __call__(self, metrics: dict[str, float], checkpoint: Path | None, /) -> None: ...
+
+
+class TrainContext(Protocol):
+    """Where :func:`fit` runs: its rank, device, model wrapping and where reports go."""
+
+    rank: int
+    world_size: int
+    device: torch.device
+    staging_root: Path  # rank 0 writes checkpoints in ``staging_root/.staging-<uuid>`` first
+
+    def prepare_model(self, model: torch.nn.Module) -> torch.nn.Module:
+        """The network (already on ``device``) as trained: DDP-wrapped when there are several
+        workers."""
+        ...
+
+    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
+        """See :class:`ReportFn` (on Ray Train this call is the workers' barrier)."""
+        ...
+
+
+class LocalContext:
+    """This process, one worker: checkpoints committed to a :class:`LocalCheckpoints` store,
+    then handed to an optional ``report(metrics, committed_folder)``."""
+
+    rank = 0
+    world_size = 1
+
+    def __init__(self, store: LocalCheckpoints, device: torch.device,
+                 report: ReportFn | None = None) -> None:
+        self.store = store
+        self.staging_root = store.root  # beside the checkpoints: committing is a rename
+        self.device = device
+        self._report = report
+
+    def prepare_model(self, model: torch.nn.Module) -> torch.nn.Module:
+        return model
+
+    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
+        path = self.store.commit(checkpoint_dir) if checkpoint_dir is not None else None
+        if self._report is not None:
+            self._report(metrics, path)
+
+
+def build_model(cfg: DepthConfig) -> torch.nn.Module:
+    """The backbone: tiny preset (optional) + ``model.kwargs``; registered builders also get
+    ``max_disp``. A plug-in (``module:callable``) gets only ``model.kwargs``."""
+    name = cfg.model.backbone
+    if ":" in name:
+        return build_backbone(name, **cfg.model.kwargs)
+    kwargs = tiny_kwargs(name) if cfg.model.tiny else {}
+    kwargs.update(cfg.model.kwargs)
+    kwargs["max_disp"] = cfg.model.max_disp
+    return build_backbone(name, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# the per-worker loop
+# --------------------------------------------------------------------------------------------
+
+
+def _tracking(cfg: DepthConfig, rank: int, run_id: str | None, extra_params: dict[str, Any]
+              ) -> AbstractContextManager[Any]:
+    """Rank 0's MLflow run (continued when ``run_id`` is known); a no-op elsewhere."""
+    if rank != 0 or not cfg.tracking.enabled:
+        return nullcontext(None)
+    params = None if run_id else {**to_dict(cfg), **extra_params}
+    return tracking.start_run(cfg.tracking.experiment, cfg.tracking.run_name or cfg.name,
+                              tracking_uri=cfg.tracking.tracking_uri, params=params,
+                              parent_run_id=None if run_id else cfg.tracking.parent_run_id,
+                              run_id=run_id, nested=False)
+
+
+def _metric_logger(run: Any) -> Callable[[dict[str, float], int], None]:
+    if run is None:
+        return lambda metrics, step: None
+    return lambda metrics, step: tracking.log_metrics(metrics, step=step)
+
+
+def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example],
+        ctx: TrainContext, resume: Path | None = None) -> dict[str, Any]:
+    """Train ``cfg.model`` until ``cfg.train.max_steps`` on one worker (plain torch).
+
+    Args:
+        data_iter: endless iterator of row batches (lists of shard-row dicts holding ``left``,
+            ``right`` and the view columns of :func:`view_columns`), ``train.batch_size`` each.
+        val_examples: decoded validation frames (rank 0; others pass ``[]``).
+        ctx: rank, world size, device, model wrapping, reports (:class:`TrainContext`).
+        resume: a checkpoint folder to continue from (``global_step`` and the MLflow run too).
+    Returns:
+        the last reported metrics plus ``global_step``, ``start_step``, ``mlflow_run_id``.
+    """
+    rank, device = ctx.rank, ctx.device
+    # 1. model, optimiser, schedule, AMP
+    if cfg.train.num_threads:
+        torch.set_num_threads(cfg.train.num_threads)
+    with torch.random.fork_rng(devices=[]):  # seeded init, the global RNG left untouched
+        torch.manual_seed(cfg.train.seed)  # the same initial weights on every worker
+        core = build_model(cfg).to(device)
+    net = ctx.prepare_model(core)
+    opt_cls = torch.optim.AdamW if cfg.train.weight_decay else torch.optim.Adam
+    optimizer = opt_cls(core.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    scheduler = cosine_schedule(optimizer, cfg.train.max_steps, cfg.train.min_lr_ratio,
+                                cfg.train.warmup_steps)
+    amp_dtype = autocast_dtype(cfg.train.amp, device)
+    state = StepState(optimizer, scheduler, make_scaler(amp_dtype, device))
+    # 2. resume
+    if resume is not None:
+        read_checkpoint(resume, core, state)
+        log.info("rank %d: resumed from %s at global_step %d", rank, resume, state.global_step)
+    start_step = state.global_step
+    cols = view_columns(cfg.view_specs)
+    rng = np.random.default_rng([cfg.train.seed, rank, start_step])
+    max_steps = cfg.train.max_steps
+    positions = sorted(cols.values())
+    extra = {"data.positions": ",".join(f"{p:g}" for p in positions), "world_size": ctx.world_size,
+             "global_batch": cfg.train.batch_size * ctx.world_size, "stereo": is_stereo(core)}
+    last: dict[str, Any] = {"global_step": state.global_step}
+    with _tracking(cfg, rank, state.extra.get("mlflow_run_id"), extra) as run:
+        if run is not None:
+            state.extra["mlflow_run_id"] = run.info.run_id
+        log_fn = _metric_logger(run)
+        window: list[dict[str, float]] = []
+        t_window = time.perf_counter()
+        if state.global_step >= max_steps:  # nothing left: report the evaluation only
+            metrics = {"global_step": float(state.global_step)}
+            if rank == 0 and val_examples:
+                metrics.update(eval_and_pictures(net, cfg, val_examples, device,
+                                                 state.global_step, log_images=run is not None))
+            ctx.report(metrics, None)
+            last = metrics
+        # 3. the loop
+        while state.global_step < max_steps:
+            rows = next(data_iter)
+            examples = [random_crop(decode_example(r, cols), cfg.data.crop, rng) for r in rows]
+            batch = move_batch(collate(examples, rng, cfg.augment), device)
+            out = train_step(net, batch, state, cfg.loss, amp_dtype, cfg.train.grad_clip)
+            window.append(out)
+            step = state.global_step
+            final = step == max_steps
+            if step % max(1, cfg.train.log_every) == 0 or final:
+                dt = (time.perf_counter() - t_window) / len(window)
+                m = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                m["sec_per_step"] = dt
+                if rank == 0:
+                    log.info("step %d/%d loss %.4f lr %.2e %.3f s/step", step, max_steps,
+                             m["loss"], m["lr"], dt)
+                log_fn(m, step)
+                window, t_window = [], time.perf_counter()
+            do_eval = final or (cfg.train.eval_every > 0 and step % cfg.train.eval_every == 0)
+            do_ckpt = final or (cfg.train.checkpoint_every > 0
+                                and step % cfg.train.checkpoint_every == 0)
+            if not (do_eval or do_ckpt):
+                continue
+            metrics = {"global_step": float(step), "loss": out["loss"], "lr": out["lr"]}
+            if do_eval and rank == 0 and val_examples:
+                vm = eval_and_pictures(net, cfg, val_examples, device, step,
+                                       log_images=run is not None)
+                metrics.update(vm)
+                log_fn({k: v for k, v in vm.items() if not k.startswith("n_")}, step)
+                log.info("step %d validation: EPE %.3f px, >3px %.2f %%", step,
+                         vm.get("epe_all", math.nan), vm.get("px3_all", math.nan))
+            if do_ckpt and rank == 0:
+                # written inside the output, removed if the write or the hand-over fails
+                root = getattr(ctx, "staging_root", None) or Path(cfg.output) / "checkpoints"
+                with staging_folder(root) as ckpt_dir:
+                    ctx.report(metrics, write_checkpoint(ckpt_dir, net, state, cfg))
+            else:
+                ctx.report(metrics, None)
+            last = metrics
+    last = {**last, "global_step": state.global_step, "start_step": start_step,
+            "mlflow_run_id": state.extra.get("mlflow_run_id")}
+    if rank == 0:
+        atomic_write_bytes(Path(cfg.output) / RESULT_FILE,
+                           json.dumps(last, indent=2, default=str).encode())
+    return last
+
+
+# --------------------------------------------------------------------------------------------
+# the job around it: config, in-process runner, result
+# --------------------------------------------------------------------------------------------
+
+
+def prepare(cfg: DepthConfig, num_train: int, workers: int) -> DepthConfig:
+    """Absolute paths, the resolved MLflow URI and ``train.max_steps`` (from epochs)."""
+    if not cfg.output:
+        raise DepthDataError("no output folder: pass --output DIR")
+    output = str(Path(cfg.output).expanduser().resolve())
+    data = dataclasses.replace(
+        cfg.data, path=str(Path(cfg.data.path).expanduser().resolve()),
+        views=cfg.data.views if cfg.data.views == ORACLE
+        else str(Path(cfg.data.views).expanduser().resolve()))
+    max_steps = cfg.train.max_steps
+    if max_steps == 0:
+        # a set smaller than one global batch: an epoch is one step (batches are filled)
+        per_epoch = max(1, num_train // (cfg.train.batch_size * workers)) if num_train else 0
+        if cfg.train.epochs == 0 or per_epoch == 0:
+            raise DepthDataError(
+                f"train.max_steps is 0 and train.epochs={cfg.train.epochs} gives no steps "
+                f"({num_train} training rows, batch {cfg.train.batch_size} x {workers} workers)")
+        max_steps = cfg.train.epochs * per_epoch
+    track = cfg.tracking
+    if track.enabled:
+        track = dataclasses.replace(track, tracking_uri=tracking.resolve_uri(track.tracking_uri))
+    return dataclasses.replace(cfg, output=output, data=data, tracking=track,
+                               train=dataclasses.replace(cfg.train, max_steps=max_steps))
+
+
+def start_job(cfg: DepthConfig, workers: int) -> tuple[DepthConfig, pa.Table, pa.Table]:
+    """Check the inputs (views first, before anything starts), :func:`prepare` the config and
+    write ``OUTPUT/config.yaml``. Returns the prepared config, the train and the val table."""
+    train, val, _ = load_tables(cfg)
+    cfg = prepare(cfg, train.num_rows, workers)
+    Path(cfg.output).mkdir(parents=True, exist_ok=True)
+    sweep_leftovers(cfg)  # what a killed run left half-written
+    dump_yaml(cfg, Path(cfg.output) / "config.yaml")
+    log.info("%d training rows, %d validation frames, views %s, %d steps", train.num_rows,
+             val.num_rows, ",".join(s.name for s in cfg.view_specs), cfg.train.max_steps)
+    return cfg, train, val
+
+
+def train_depth_inprocess(cfg: DepthConfig, report: ReportFn | None = None) -> dict[str, Any]:
+    """Run :func:`fit` in this process (one worker, no Ray); resume from ``OUTPUT/checkpoints``.
+
+    ``report(metrics, checkpoint_path)`` (optional) is called after each evaluation/checkpoint
+    with the committed checkpoint folder (or None), e.g. to forward to Ray Tune.
+    """
+    cfg, train, val = start_job(cfg, 1)
+    store = LocalCheckpoints(Path(cfg.output) / "checkpoints", cfg.train.keep_last)
+    resume = store.latest()
+    start = checkpoint_step(resume) if resume is not None else 0
+    device = torch.device("cuda" if torch.cuda.is_available() and cfg.scaling.use_gpu != "no"
+                          else "cpu")
+    data = table_batches(train, cfg.train.batch_size, cfg.train.seed, start_epoch=start)
+    result = fit(cfg, data, decode_val(val), LocalContext(store, device, report), resume=resume)
+    return finish(cfg, result, store.latest())
+
+
+def read_result(cfg: DepthConfig) -> dict[str, Any]:
+    """``OUTPUT/result.json`` as written by rank 0 (empty when there is none)."""
+    path = Path(cfg.output) / RESULT_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def finish(cfg: DepthConfig, result: dict[str, Any], checkpoint: Path | None) -> dict[str, Any]:
+    """``result`` over ``OUTPUT/result.json`` plus the checkpoint, pictures and output paths,
+    written back to ``result.json`` and returned."""
+    out = {**read_result(cfg), **result}
+    out["checkpoint"] = str(checkpoint) if checkpoint is not None else None
+    out["pictures"] = str(Path(cfg.output) / "pictures")
+    out["output"] = cfg.output
+    atomic_write_bytes(Path(cfg.output) / RESULT_FILE,
+                       json.dumps(out, indent=2, default=str).encode())
+    return out
+
+
+def summary_line(result: dict[str, Any]) -> str:
+    """``train_depth: step N, EPE all/occ/oof …, >3px …, D1 … -> checkpoint …, pictures …``."""
+    def f(key: str, fmt: str = "{:.3f}") -> str:
+        v = result.get(key)
+        return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
+
+    return (f"train_depth: step {int(result.get('global_step', 0))}, "
+            f"EPE all {f('epe_all')} / occ {f('epe_occ')} / oof {f('epe_oof')} px, "
+            f">3px all {f('px3_all', '{:.2f}')} %, D1 all {f('d1_all', '{:.2f}')} % "
+            f"-> checkpoint {result.get('checkpoint')}, pictures {result.get('pictures')}")
+
+
+__all__ = [
+    "LocalContext", "ReportFn", "TrainContext", "build_model", "finish", "fit", "prepare",
+    "read_result", "start_job", "summary_line", "train_depth_inprocess",
+]

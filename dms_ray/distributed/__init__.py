@@ -1,0 +1,1 @@
+"""The Ray wiring: the only package besides dms_ray.sweep that imports Ray."""

@@ -1,0 +1,296 @@
+"""The generation job on Ray Data: multi-baseline views for a whole stereo dataset.
+
+The plan is built on the driver and executed by Ray:
+
+1. list the input (``dms_ray.data.inputs``): stereo shards (unreadable files become error rows)
+   or a dataset layout (sample references only; files are read by tasks);
+2. resume (``dms_ray.generator.plan``): keep, per sample, only the views still missing from
+   ``OUTPUT/views`` for the same parameters;
+3. split the samples to do into work units of ``batch_size`` (one Ray block each, so every
+   actor gets work and a lost actor or node costs only its units) and check that the actors
+   and the decode tasks fit the cluster (:func:`plan_actors`: refuse, never hang);
+4. decode in CPU tasks (``PrepareUnits``); a bad sample becomes an error row;
+5. generate and write in an actor pool (``ViewWriter``, ``num_gpus=1`` each only when the cluster
+   has GPUs, spread over the nodes): one content-named Parquet part per unit, straight from the
+   actor to ``OUTPUT`` (a shared filesystem on a multi-node cluster), so a unit Ray runs again
+   rewrites the same file and image bytes never pass through the driver;
+6. the driver streams the status rows (progress bar), then counts what is on disk (duplicates
+   removed first), writes ``OUTPUT/errors`` and ``OUTPUT/summary.json`` — also when the
+   pipeline itself failed — and logs params, counts and pictures to MLflow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import ray
+
+from dms_ray.config import dump_yaml
+from dms_ray.data.inputs import bundled_sample_shards, detect_dataset, list_shard_input
+from dms_ray.data.shards import atomic_write_bytes, remove_stale_temp_files
+from dms_ray.distributed.cluster import use_gpus
+from dms_ray.generator.outputs import Summary, remove_duplicate_views, write_errors
+from dms_ray.generator.plan import (
+    GenerateConfig,
+    Plan,
+    existing_views,
+    generator_id,
+    plan_work,
+    view_keys,
+    work_units,
+)
+from dms_ray.generator.stages import PrepareUnits, ViewWriter
+
+log = logging.getLogger(__name__)
+
+
+class ResourceError(ValueError):
+    """The requested actors do not fit the cluster (the job would wait forever)."""
+
+
+def alive_nodes() -> list[dict[str, float]]:
+    """CPU / GPU totals of each alive node."""
+    return [{"CPU": float(n["Resources"].get("CPU", 0)), "GPU": float(n["Resources"].get("GPU", 0))}
+            for n in ray.nodes() if n.get("Alive")]
+
+
+def _place(nodes: list[dict[str, float]], n: int, cpus: float, gpus: float, spread: bool
+           ) -> list[float] | None:
+    """Free CPU per node after placing ``n`` actors (packed: first fit; spread: round robin),
+    or None when they do not fit."""
+    free = [[nd["CPU"], nd["GPU"]] for nd in nodes]
+    start = 0
+    for _ in range(n):
+        order = list(range(start, len(free))) + list(range(start)) if spread else range(len(free))
+        for i in order:
+            if free[i][0] >= cpus - 1e-9 and free[i][1] >= gpus - 1e-9:
+                free[i][0] -= cpus
+                free[i][1] -= gpus
+                start = (i + 1) % len(free)
+                break
+        else:
+            return None
+    return [f[0] for f in free]
+
+
+def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int
+                ) -> tuple[int, dict[str, float]]:
+    """Actor count and per-actor resources, checked against what the nodes have.
+
+    ``actors=auto``: one per GPU, or on a CPU-only cluster as many as the CPUs allow beside one
+    decode task (never more than there are work units). The decode tasks (``decode_cpus`` each)
+    must still find a node with room however Ray places the actors (packed or spread); when they
+    would not, or the actors do not fit at all, :class:`ResourceError` says what fits instead of
+    letting the job wait forever."""
+    total_cpu = sum(nd["CPU"] for nd in nodes)
+    total_gpu = int(sum(nd["GPU"] for nd in nodes))
+    c, d = cfg.cpus_per_actor, cfg.decode_cpus
+    auto = cfg.actors in ("auto", 0)
+    if auto:
+        n = total_gpu if total_gpu else (int((total_cpu - d) // c) if c > 0 else len(nodes))
+        n = max(1, min(n, units))
+    else:
+        n = int(cfg.actors)
+    gpu = 1.0 if use_gpus("auto", n, {"GPU": total_gpu}) else 0.0
+    if total_gpu and not gpu:
+        raise ResourceError(f"actors={n} asks for one GPU each; the cluster has {total_gpu} GPU(s): "
+                            f"use actors={total_gpu} (or actors=auto)")
+    for spread in (False, True):
+        free = _place(nodes, n, c, gpu, spread)
+        if free is None or max(free, default=0.0) < d - 1e-9:
+            fits = [k for k in range(n, 0, -1)
+                    if all((f := _place(nodes, k, c, gpu, s)) is not None and max(f) >= d - 1e-9
+                           for s in (False, True))]
+            biggest = max(nd["CPU"] for nd in nodes) if nodes else 0.0
+            hint = f"actors={fits[0]}" if fits else f"cpus_per_actor <= {max(0.0, biggest - d):g}"
+            have = ", ".join(f"{nd['CPU']:g} CPU" + (f" + {nd['GPU']:g} GPU" if nd["GPU"] else "")
+                             for nd in nodes)
+            raise ResourceError(
+                f"{n} actor(s) x {c:g} CPU{' + 1 GPU' if gpu else ''} do not leave {d:g} CPU for the "
+                f"decode tasks on any node (nodes: {have}); the job would wait forever. "
+                f"What fits: {hint} (or a smaller decode_cpus)")
+    res = {"num_cpus": c, **({"num_gpus": 1} if gpu else {})}
+    return n, res
+
+
+def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
+    from tqdm import tqdm
+
+    # 1. check inputs, clean what killed runs left
+    if not cfg.input:
+        raise ValueError("--input is required")
+    if not cfg.output:
+        raise ValueError("--output is required")
+    output = Path(cfg.output).resolve()
+    cfg = dataclasses.replace(cfg, output=str(output))
+    if cfg.overwrite and output.exists():
+        for sub in ("views", "png", "pictures", "errors"):
+            shutil.rmtree(output / sub, ignore_errors=True)
+    output.mkdir(parents=True, exist_ok=True)
+    stale = remove_stale_temp_files(output)
+    if stale:
+        log.info("removed %d temporary file(s) left by an interrupted run", len(stale))
+    if not ray.is_initialized():
+        ray.init(log_to_driver=False)
+    t0 = time.perf_counter()
+
+    # 2. list the input (a bundled sample is first written as shards beside the output)
+    in_path = Path(cfg.input)
+    dataset = detect_dataset(cfg.input) if cfg.dataset == "auto" else cfg.dataset
+    if dataset == "sample":
+        in_path = bundled_sample_shards(cfg.input, output / "input")
+    list_errors: list[dict[str, str]] = []
+    loader = None
+    if dataset in ("shards", "sample"):
+        files, ids, list_errors = list_shard_input(in_path)
+        sources: dict[str, Any] = shard_sources(files)
+    else:
+        from dms_ray.data import layouts
+
+        refs = layouts.open_layout(dataset, in_path, split=cfg.split).list_refs()
+        ids = [r.sample_id for r in refs]
+        sources, loader = {r.sample_id: r for r in refs}, layouts.load_ref
+    if cfg.limit:
+        ids = ids[: cfg.limit]
+    n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
+
+    # 3. resume: keep only what is missing for these parameters
+    views_dir = output / "views"
+    dupes = remove_duplicate_views(views_dir)
+    if dupes:
+        log.warning("%s: removed %d duplicate view row(s) left by an earlier run", views_dir, dupes)
+    gen_id = generator_id(cfg.model)
+    keys = view_keys(cfg, gen_id)
+    before = existing_views(views_dir)
+    plan = plan_work(ids, keys, before, cfg.overwrite, output)
+    plan.errors = list_errors
+    manifest = {"generator": gen_id, "model": cfg.model,
+                "views": {n: s.position for n, s in cfg.specs.items()},
+                "steps": cfg.steps, "scheduler": cfg.scheduler, "seed": cfg.seed, "params_keys": keys}
+    atomic_write_bytes(output / "manifest.json", json.dumps(manifest, indent=2).encode())
+    dump_yaml(cfg, output / "config.yaml")
+    units = work_units(list(plan.todo), cfg.batch_size)
+    log.info("%d inputs: %d to do in %d unit(s), %d already written", plan.inputs, len(plan.todo),
+             len(units), len(plan.skipped))
+
+    # 4. build the Ray Data plan: one block per work unit
+    status: dict[str, dict[str, Any]] = {}
+    aborted = ""
+    if units:
+        n_actors, res = plan_actors(cfg, alive_nodes(), len(units))
+        log.info("%d actor(s), each %s", n_actors, res)
+        picture_ids = frozenset(list(plan.todo)[: cfg.pictures])
+        ds = ray.data.from_items([{"unit": i} for i in range(len(units))],
+                                 override_num_blocks=len(units))
+        ds = ds.map_batches(PrepareUnits(units, plan.todo, {s: sources[s] for s in plan.todo}, loader),
+                            batch_size=None, num_cpus=cfg.decode_cpus)
+        ds = ds.map_batches(
+            ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id), batch_format="pyarrow",
+            batch_size=None, compute=ray.data.ActorPoolStrategy(size=n_actors),
+            ray_remote_args_fn=_spread, **res,
+        )
+        # 5. run, streaming status rows back to the driver (a unit run twice reports twice)
+        bar = tqdm(total=len(plan.todo), desc="generate", unit="sample", disable=not progress)
+        try:
+            for batch in ds.iter_batches(batch_format="pyarrow", batch_size=None):
+                for row in batch.to_pylist():
+                    if row["sample_id"] not in status:
+                        bar.update(1)
+                    status[row["sample_id"]] = row
+        except Exception as exc:  # the pipeline itself failed: account for what is on disk
+            aborted = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            log.error("generation pipeline stopped: %s", exc)
+        bar.close()
+
+    # 6. the account, from what is on disk
+    summary, errors = account(output, plan, keys, before, status, n_inputs, aborted)
+    summary.seconds = time.perf_counter() - t0
+    write_errors(output, errors)
+    summary.write(output)
+    if cfg.tracking.enabled:
+        track(cfg, summary, output)
+    return summary
+
+
+def _spread() -> dict[str, Any]:
+    """Remote args of each generating actor: spread over the nodes."""
+    return {"scheduling_strategy": "SPREAD"}
+
+
+def shard_sources(files: list[Path]) -> dict[str, str]:
+    """sample_id -> the shard file that holds it."""
+    import pyarrow.parquet as pq
+
+    return {sid: str(f) for f in files
+            for sid in pq.read_table(f, columns=["sample_id"]).column("sample_id").to_pylist()}
+
+
+def account(output: Path, plan: Plan, keys: dict[str, str], before: dict[tuple[str, str], str],
+            status: dict[str, dict[str, Any]], n_inputs: int, aborted: str
+            ) -> tuple[Summary, list[dict[str, str]]]:
+    """Summary and error rows counted from ``OUTPUT/views`` after the run (duplicates removed
+    first): a sample is written when every view asked for it is on disk with this run's
+    parameters; any other sample to do is failed, with its actor's message or "no output"."""
+    views_dir = output / "views"
+    dupes = remove_duplicate_views(views_dir)
+    if dupes:
+        log.warning("%s: removed %d duplicate view row(s)", views_dir, dupes)
+    have = existing_views(views_dir)
+    errors = list(plan.errors)
+    written, new_views, workers = 0, 0, {}
+    for sid, names in plan.todo.items():
+        row = status.get(sid, {})
+        if all(have.get((sid, n)) == keys[n] for n in names):
+            written += 1
+            new_views += sum((sid, n) not in before for n in names)
+            if row.get("worker"):
+                workers[row["worker"]] = workers.get(row["worker"], 0) + 1
+            if row.get("stage"):  # written, but an optional file failed
+                errors.append({"sample_id": sid, "stage": row["stage"], "message": row["message"]})
+            continue
+        if row.get("status") == "failed":
+            errors.append({"sample_id": sid, "stage": row["stage"], "message": row["message"]})
+        else:
+            errors.append({"sample_id": sid, "stage": "lost",
+                           "message": aborted or "no views on disk and no status from the actors"})
+    failed = n_inputs - len(plan.skipped) - written
+    summary = Summary(inputs=n_inputs, written=written, skipped=len(plan.skipped), failed=failed,
+                      views=new_views, seconds=0.0, output=str(output), duplicates_removed=dupes,
+                      aborted=aborted, workers=workers)
+    return summary, errors
+
+
+def track(cfg: GenerateConfig, summary: Summary, output: Path) -> None:
+    """Params, counts, pictures and the summary files in one MLflow run, FAILED when the
+    pipeline stopped early. A tracking failure is a warning (with its reason): the views on disk
+    are the job's result and stay."""
+    import mlflow
+
+    from dms_ray import tracking
+
+    t = cfg.tracking
+    try:
+        with tracking.start_run(t.experiment, t.run_name or output.name, t.tracking_uri, params=cfg):
+            tracking.log_metrics({"inputs": summary.inputs, "written": summary.written,
+                                  "skipped": summary.skipped, "failed": summary.failed,
+                                  "views": summary.views, "views_per_s": summary.views_per_s,
+                                  "seconds": summary.seconds, "actors": len(summary.workers),
+                                  "duplicates_removed": summary.duplicates_removed})
+            for sheet in sorted((output / "pictures").glob("*.png"))[:16]:
+                tracking.log_artifact(sheet, "pictures")
+            for name in ("summary.json", "manifest.json", "config.yaml"):
+                tracking.log_artifact(output / name)
+            if (output / "errors" / "errors.csv").exists():
+                tracking.log_artifact(output / "errors" / "errors.csv")
+            if summary.aborted:
+                mlflow.set_tag("aborted", summary.aborted[:5000])
+                mlflow.end_run(status="FAILED")
+    except Exception as exc:  # tracking must never lose the generated views
+        log.warning("MLflow logging to %s failed (%s: %s); the views and summary.json in %s are "
+                    "complete", t.tracking_uri or "the default store", type(exc).__name__, exc, output)

@@ -1,0 +1,404 @@
+"""The generator job's training loop, run the same way in one process or on every Ray worker.
+
+:func:`train_loop` builds the model, resumes from the context's latest checkpoint and trains to
+``train.max_steps``, validating and checkpointing on rank 0. A :class:`TrainContext` hides where
+batches come from and where checkpoints go: :class:`LocalContext` (``backend: local``, this
+process, checkpoints in ``OUTPUT/local/NAME/checkpoint_NNNNNNNN``) here, the Ray Train worker's
+context in :mod:`dms_ray.distributed.train_generator`. Either backend resumes from the newest
+checkpoint of the run (same ``name`` and ``--output``), whichever backend wrote it, and continues
+``global_step``. Checkpoint layout: :mod:`dms_ray.generator.checkpoints`; checkpoints are
+written in a staging folder inside the output (``ctx.staging_root``, never the system temp dir)
+and renamed into place or reported to Ray, and removed if that fails (:mod:`dms_ray.staging`).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import shutil
+import time
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from dms_ray import tracking
+from dms_ray.config import to_dict
+from dms_ray.data.codec import decode_png
+from dms_ray.data.shards import StereoSample, decode_sample, iter_rows
+from dms_ray.generator.batches import augment_batch, fill_indices
+from dms_ray.generator.checkpoints import (
+    TRAINER_STATE,
+    latest_of,
+    local_checkpoints,
+    ray_checkpoints,
+    read_global_step,
+    restore_checkpoint,
+    sweep_leftovers,
+    write_checkpoint,
+)
+from dms_ray.generator.config import NEW_TINY, GeneratorJobConfig
+from dms_ray.generator.data import TrainDataError, shard_files
+from dms_ray.generator.evaluation import comparison_picture, evaluate_views
+from dms_ray.generator.model import DMSModel, inspect_model_folder, load, load_sd
+from dms_ray.generator.sampler import DMSGenerator
+from dms_ray.generator.tiny import build_tiny
+from dms_ray.generator.training import StepSettings, make_train_state, train_step
+from dms_ray.staging import commit_folder, is_staging, staging_folder
+
+log = logging.getLogger(__name__)
+
+Pair = tuple[np.ndarray, np.ndarray]  # uint8 (H, W, 3) left and right views
+
+
+class TrainContext(Protocol):
+    """Where :func:`train_loop` runs: its rank, device, data and checkpoint store."""
+
+    rank: int
+    world_size: int
+    device: torch.device
+    staging_root: Path  # rank 0 writes checkpoints in ``staging_root/.staging-<uuid>`` first
+
+    def prepare_model(self, unet: torch.nn.Module) -> torch.nn.Module:
+        """The UNet on this worker's device (DDP-wrapped when there are several workers)."""
+        ...
+
+    def latest_checkpoint(self) -> Path | None:
+        """The checkpoint folder to resume from (None: start fresh)."""
+        ...
+
+    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
+        """Hand over metrics and, on rank 0, a freshly written checkpoint folder (moved away or
+        copied: what is left of it is removed afterwards)."""
+        ...
+
+    def train_pairs(self, rng: np.random.Generator) -> Iterator[list[Pair]]:
+        """Endless batches of ``train.batch_size`` training pairs for this worker."""
+        ...
+
+    def val_samples(self) -> list[StereoSample]:
+        """Up to ``val.max_samples`` validation samples."""
+        ...
+
+
+# --------------------------------------------------------------------------------------------
+# model and step settings
+# --------------------------------------------------------------------------------------------
+
+
+def check_model_source(pretrained: str) -> None:
+    """Fail fast on a model folder that is missing a component or has a non-DMS UNet."""
+    if pretrained in (NEW_TINY, "tiny"):
+        return
+    inspect_model_folder(pretrained)
+
+
+def build_model(cfg: GeneratorJobConfig) -> DMSModel:
+    m = cfg.model
+    if m.pretrained == NEW_TINY:
+        model = build_tiny(seed=m.tiny_seed, prediction_type=m.prediction_type or "sample")
+    elif m.pretrained == "tiny":
+        model = load("tiny", m.prediction_type)
+    else:
+        model = load_sd(m.pretrained, m.prediction_type, m.widen_mode)
+    if m.gradient_checkpointing:
+        model.unet.enable_gradient_checkpointing()
+    return model
+
+
+def resolve_mixed_precision(mode: str, device: torch.device) -> str:
+    if mode != "auto":
+        return mode
+    if device.type != "cuda":
+        return "no"
+    return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+
+
+def step_settings(cfg: GeneratorJobConfig, device: torch.device) -> StepSettings:
+    t = cfg.train
+    return StepSettings(lr=t.lr, warmup_steps=t.warmup_steps, grad_accum=t.grad_accum,
+                        decay_start=t.lr_decay_start, decay_end=t.max_steps,
+                        lr_final=t.lr_final,
+                        mixed_precision=resolve_mixed_precision(t.mixed_precision, device),
+                        max_grad_norm=t.max_grad_norm, ema_decay=t.ema_decay)
+
+
+# --------------------------------------------------------------------------------------------
+# the local context
+# --------------------------------------------------------------------------------------------
+
+
+class LocalContext:
+    """Single process, checkpoints in ``OUTPUT/local/NAME``; data read into memory."""
+
+    rank = 0
+    world_size = 1
+
+    def __init__(self, cfg: GeneratorJobConfig) -> None:
+        self.cfg = cfg
+        self.root = Path(cfg.output).expanduser().resolve() / "local" / cfg.name
+        self.staging_root = self.root  # same folder as the checkpoints: a rename moves them
+        self.device = torch.device("cuda" if torch.cuda.is_available()
+                                   and cfg.scaling.use_gpu != "no" else "cpu")
+
+    def prepare_model(self, unet: torch.nn.Module) -> torch.nn.Module:
+        return unet.to(self.device)
+
+    def checkpoints(self) -> list[Path]:
+        return local_checkpoints(self.cfg)
+
+    def latest_checkpoint(self) -> Path | None:
+        """The newest local checkpoint, or a newer one the Ray backend wrote for this run."""
+        return latest_of(self.checkpoints() + ray_checkpoints(self.cfg))
+
+    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
+        if checkpoint_dir is None:
+            return
+        step = read_global_step(checkpoint_dir)
+        commit_folder(checkpoint_dir, self.root / f"checkpoint_{step:08d}")  # appears atomically
+        for old in self.checkpoints()[:-self.cfg.checkpoint.keep]:
+            shutil.rmtree(old)
+
+    def train_pairs(self, rng: np.random.Generator) -> Iterator[list[Pair]]:
+        files = shard_files(self.cfg.data.shards)
+        pairs = []
+        for f in files:
+            for row in iter_rows(f, columns=["left", "right", "split"]):
+                if row["split"] == self.cfg.data.train_split:
+                    pairs.append((decode_png(row["left"]), decode_png(row["right"])))
+        b = self.cfg.train.batch_size
+        if not pairs:
+            raise TrainDataError(f"no training pairs (split {self.cfg.data.train_split!r}) in "
+                                 f"{', '.join(self.cfg.data.shards)}")
+        if len(pairs) < b:
+            log.warning("the training set holds %d pairs, fewer than a batch of %d: every batch "
+                        "repeats pairs (drawn with replacement) to fill it", len(pairs), b)
+            while True:
+                yield [pairs[j] for j in fill_indices(len(pairs), b, rng)]
+        while True:
+            order = rng.permutation(len(pairs))
+            for i in range(0, len(order) - b + 1, b):
+                yield [pairs[j] for j in order[i:i + b]]
+
+    def val_samples(self) -> list[StereoSample]:
+        out: list[StereoSample] = []
+        for f in shard_files(self.cfg.data.shards):
+            for row in iter_rows(f):
+                if row.get("split") == self.cfg.data.val_split:
+                    out.append(decode_sample(row))
+                    if len(out) >= self.cfg.val.max_samples:
+                        return out
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# tracking and validation
+# --------------------------------------------------------------------------------------------
+
+
+def tracking_uri(cfg: GeneratorJobConfig) -> str:
+    """The run's MLflow store: ``tracking.tracking_uri``, else SQLite under the output."""
+    return cfg.tracking.tracking_uri or tracking.default_tracking_uri(
+        Path(cfg.output).expanduser().resolve())
+
+
+def end_killed_run(cfg: GeneratorJobConfig) -> bool:
+    """After the driver was stopped (SIGTERM/SIGINT) while Ray workers trained: end the run's
+    MLflow run KILLED if it is still RUNNING. Its id is read from the newest checkpoint; a run
+    stopped before its first checkpoint is not known here (it stays RUNNING)."""
+    if not cfg.tracking.enabled:
+        return False
+    latest = LocalContext(cfg).latest_checkpoint()
+    if latest is None:
+        return False
+    run_id = json.loads((latest / TRAINER_STATE).read_text()).get("mlflow_run_id")
+    return tracking.end_run_if_running(run_id, "KILLED", tracking_uri(cfg))
+
+
+def _tracking(cfg: GeneratorJobConfig, rank: int, run_id: str | None
+              ) -> AbstractContextManager[Any]:
+    """The MLflow run on rank 0 (resumed when ``run_id`` is known), else a no-op."""
+    t = cfg.tracking
+    if rank != 0 or not t.enabled:
+        return nullcontext(None)
+    uri = tracking_uri(cfg)
+    params = {**to_dict(cfg), "global_batch": cfg.global_batch}
+    return tracking.start_run(t.experiment, t.run_name or cfg.name, tracking_uri=uri,
+                              params=None if run_id else params, run_id=run_id,
+                              parent_run_id=t.parent_run_id)
+
+
+def _log_metrics(run: Any, metrics: dict[str, float], step: int) -> None:
+    if run is not None:
+        tracking.log_metrics(metrics, step=step)
+
+
+def validate(model: DMSModel, eval_unet: torch.nn.Module, samples: list[StereoSample],
+             cfg: GeneratorJobConfig) -> tuple[dict[str, float], np.ndarray | None]:
+    """Bounded validation: ``val.max_samples`` pairs, ``val.steps`` sampler steps."""
+    if not samples:
+        return {}, None
+    t0 = time.time()
+    has_views = all(s.views for s in samples)
+    names = [v for v in cfg.val.views if v in ("r_hat", "l_hat") or has_views]
+    gen = DMSGenerator(model, max_batch=32)
+    metrics, outs = evaluate_views(gen, samples, names, cfg.val.steps, cfg.val.seed,
+                                   cfg.val.scheduler, unet=eval_unet)
+    picture = comparison_picture(samples[0], outs[0], names)
+    metrics = {f"val/{k}": v for k, v in metrics.items()}
+    metrics["val/seconds"] = time.time() - t0
+    return metrics, picture
+
+
+# --------------------------------------------------------------------------------------------
+# the loop (every worker)
+# --------------------------------------------------------------------------------------------
+
+
+def _micro_batches(cfg: GeneratorJobConfig, pairs: Iterator[list[Pair]],
+                   rng: np.random.Generator) -> list[dict[str, torch.Tensor]]:
+    """``train.grad_accum`` augmented micro-batches for one optimiser step."""
+    crop = cfg.data.crop
+    mbs = []
+    for _ in range(cfg.train.grad_accum):
+        raw = next(pairs)
+        if cfg.data.full_frame:  # whole frames, edge-padded to data.crop (the paper's)
+            too_big = [p[0].shape[:2] for p in raw
+                       if p[0].shape[0] > crop[0] or p[0].shape[1] > crop[1]]
+            if too_big:
+                raise TrainDataError(f"data.full_frame: a frame of {too_big[0]} is larger "
+                                     f"than data.crop {tuple(crop)}")
+        mbs.append(augment_batch(raw, crop, rng, cfg.data.mirror_swap))
+    return mbs
+
+
+def train_loop(cfg: GeneratorJobConfig, ctx: TrainContext) -> dict[str, Any]:
+    """Train until ``train.max_steps`` (resuming from the context's latest checkpoint)."""
+    torch.set_num_threads(max(1, cfg.train.num_threads))
+    device = ctx.device
+    model = build_model(cfg)
+    settings = step_settings(cfg, device)
+    frozen_dtype = None
+    if device.type == "cuda" and settings.mixed_precision != "no":
+        frozen_dtype = torch.bfloat16 if settings.mixed_precision == "bf16" else torch.float16
+    model.to(device, torch.float32, frozen_dtype)
+    unet = ctx.prepare_model(model.unet)
+    state = make_train_state(model.unet, settings)
+    trainer_state: dict[str, Any] = {}
+    latest = ctx.latest_checkpoint()
+    if latest is not None:
+        trainer_state = restore_checkpoint(latest, model.unet, state)
+        log.info("resumed from %s at global_step %d", latest, state.global_step)
+        if is_staging(latest):  # a copy downloaded for the restore
+            shutil.rmtree(latest, ignore_errors=True)
+    start_step = state.global_step
+    scheduler = model.make_scheduler("ddpm")
+    rng = np.random.default_rng([cfg.train.seed, ctx.rank, start_step])
+    gen = torch.Generator("cpu").manual_seed(int(rng.integers(2**62)))
+    eval_unet = copy.deepcopy(model.unet).eval().requires_grad_(False)
+    val_set = ctx.val_samples() if (ctx.rank == 0 and cfg.val.every_steps > 0) else []
+    pairs = ctx.train_pairs(rng)
+    if ctx.rank == 0:
+        log.info("global batch %d = %d workers x %d x %d accumulation; start step %d / %d",
+                 cfg.global_batch, ctx.world_size, cfg.train.batch_size, cfg.train.grad_accum,
+                 start_step, cfg.train.max_steps)
+    window: list[float] = []
+    t_window = time.time()
+    last: dict[str, Any] = {"global_step": state.global_step}
+    with _tracking(cfg, ctx.rank, trainer_state.get("mlflow_run_id")) as run:
+        if run is not None:
+            trainer_state["mlflow_run_id"] = run.info.run_id
+        while state.global_step < cfg.train.max_steps:
+            out = train_step(model, unet, scheduler, state, _micro_batches(cfg, pairs, rng),
+                             settings, gen)
+            window.append(out["loss"])
+            step = state.global_step
+            if step % cfg.train.log_every == 0 or step == cfg.train.max_steps:
+                dt = (time.time() - t_window) / max(1, len(window))
+                m = {"train/loss": float(np.mean(window)), "train/lr": out["lr"],
+                     "train/grad_norm": out["grad_norm"], "train/sec_per_step": dt,
+                     "train/pairs_per_sec": cfg.global_batch / max(dt, 1e-9)}
+                if ctx.rank == 0:
+                    log.info("step %d loss %.4f lr %.2e %.3f s/step", step, m["train/loss"],
+                             out["lr"], dt)
+                _log_metrics(run, m, step)
+                window, t_window = [], time.time()
+            final = step == cfg.train.max_steps
+            do_val = cfg.val.every_steps > 0 and (step % cfg.val.every_steps == 0 or final)
+            do_ckpt = step % cfg.checkpoint.every_steps == 0 or final
+            if not (do_val or do_ckpt):
+                continue
+            metrics: dict[str, float] = {"global_step": float(step)}
+            if state.ema is not None:
+                state.ema.copy_to(eval_unet)
+            else:
+                eval_unet.load_state_dict(model.unet.state_dict())
+            if do_val and ctx.rank == 0:
+                vm, picture = validate(model, eval_unet, val_set, cfg)
+                metrics.update(vm)
+                _log_metrics(run, vm, step)
+                if vm:
+                    log.info("step %d validation: %s", step, ", ".join(
+                        f"{k[4:]} {v:.3f}" for k, v in vm.items() if k.endswith(("psnr", "ssim"))))
+                if run is not None and picture is not None:
+                    tracking.log_image(picture, f"val/step_{step:08d}.png")
+            if do_ckpt and ctx.rank == 0:
+                # written inside the output, removed if the write or the hand-over fails
+                with staging_folder(ctx.staging_root) as ckpt_dir:
+                    write_checkpoint(ckpt_dir, model, eval_unet, state, cfg, trainer_state)
+                    ctx.report(metrics, ckpt_dir)
+            else:
+                ctx.report(metrics, None)
+            last = metrics
+    return last
+
+
+# --------------------------------------------------------------------------------------------
+# drivers without Ray
+# --------------------------------------------------------------------------------------------
+
+
+def prepare(cfg: GeneratorJobConfig) -> GeneratorJobConfig:
+    """Checks before any training: data shards, model folder, output; absolute paths."""
+    if not cfg.output:
+        raise TrainDataError("no output folder: pass --output DIR")
+    files = shard_files(cfg.data.shards)
+    check_model_source(cfg.model.pretrained)
+    shards = tuple(str(Path(s).expanduser().resolve()) for s in cfg.data.shards)
+    out = str(Path(cfg.output).expanduser().resolve())
+    sweep_leftovers(replace(cfg, output=out))  # what a killed run left half-written
+    log.info("%d shard files in %d folder(s); global batch %d", len(files), len(shards),
+             cfg.global_batch)
+    return replace(cfg, output=out, data=replace(cfg.data, shards=shards))
+
+
+def run_local(cfg: GeneratorJobConfig) -> dict[str, Any]:
+    """Train in this process (``backend: local``); returns the last metrics + ``checkpoint``."""
+    cfg = prepare(cfg)
+    ctx = LocalContext(cfg)
+    result = train_loop(cfg, ctx)
+    result["checkpoint"] = str(ctx.latest_checkpoint())
+    return result
+
+
+def seconds_per_step(cfg: GeneratorJobConfig, steps: int = 5) -> float:
+    """Measure the training step alone (no data loading), for the notes."""
+    torch.set_num_threads(max(1, cfg.train.num_threads))
+    model = build_model(cfg)
+    s = replace(step_settings(cfg, torch.device("cpu")), grad_accum=1)
+    state = make_train_state(model.unet, s)
+    sched = model.make_scheduler("ddpm")
+    g = torch.Generator().manual_seed(0)
+    h, w = cfg.data.crop
+    batch = {"left": torch.rand(cfg.train.batch_size, 3, h, w, generator=g) * 2 - 1,
+             "right": torch.rand(cfg.train.batch_size, 3, h, w, generator=g) * 2 - 1}
+    train_step(model, model.unet, sched, state, [batch], s, g)  # warm-up
+    t0 = time.time()
+    for _ in range(steps):
+        train_step(model, model.unet, sched, state, [batch], s, g)
+    return (time.time() - t0) / steps

@@ -1,0 +1,152 @@
+"""What the generation job leaves in ``OUTPUT``: view parts, the errors table, the summary.
+
+``OUTPUT/views/part-<digest>.parquet`` holds one actor batch. Its name is the digest of what it
+holds (the sorted ``(sample_id, view, params_key)`` of its rows), and it is written to a
+temporary name and renamed, so a batch that Ray runs again (a restarted actor, a lost node)
+rewrites the same file instead of adding a second one. :func:`remove_duplicate_views` is the
+final check that keeps exactly one row per ``(sample_id, view)`` (earlier runs of older
+versions could leave more); :func:`views_on_disk` is what the summary counts.
+
+``OUTPUT/errors/`` (``errors.parquet`` + ``errors.csv``: this run's failures),
+``OUTPUT/summary.json`` and the one-line summary the job prints complete the folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dms_ray.data.shards import VIEW_SCHEMA, atomic_write_bytes, part_files, temp_path
+
+ERROR_SCHEMA = pa.schema([("sample_id", pa.string()), ("stage", pa.string()), ("message", pa.string())])
+
+
+def part_name(keys: Iterable[tuple[str, str, str]]) -> str:
+    """``part-<digest>.parquet`` from the ``(sample_id, view, params_key)`` a part holds."""
+    text = json.dumps(sorted(keys))
+    return f"part-{hashlib.sha256(text.encode()).hexdigest()[:24]}.parquet"
+
+
+def _write_table(table: pa.Table, path: Path) -> None:
+    tmp = temp_path(path)
+    try:
+        pq.write_table(table, tmp)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_part(directory: Path, rows: list[dict[str, Any]]) -> Path:
+    """One Parquet part named by its content, written atomically (an existing part of the same
+    name holds the same views and is replaced by an identical file)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / part_name((r["sample_id"], r["view"], r["params_key"]) for r in rows)
+    _write_table(pa.Table.from_pylist(rows, schema=VIEW_SCHEMA), path)
+    return path
+
+
+def views_on_disk(views_dir: Path) -> dict[tuple[str, str], list[str]]:
+    """(sample_id, view) -> the params_key of every row that holds it (more than one = a
+    duplicate)."""
+    out: dict[tuple[str, str], list[str]] = {}
+    if not views_dir.is_dir():
+        return out
+    for f in part_files(views_dir):
+        t = pq.read_table(f, columns=["sample_id", "view", "params_key"])
+        for sid, view, key in zip(*(t.column(c).to_pylist() for c in t.column_names)):
+            out.setdefault((sid, view), []).append(key)
+    return out
+
+
+def remove_duplicate_views(views_dir: Path) -> int:
+    """Keep one row per ``(sample_id, view)`` (the first, in part-name order): parts holding a
+    pair already seen are rewritten without it (atomically) or removed when nothing is left.
+    Returns the number of rows removed."""
+    if not views_dir.is_dir():
+        return 0
+    seen: set[tuple[str, str]] = set()
+    removed = 0
+    for f in part_files(views_dir):
+        ids = pq.read_table(f, columns=["sample_id", "view"])
+        pairs = list(zip(ids.column("sample_id").to_pylist(), ids.column("view").to_pylist()))
+        keep, here = [], set()
+        for i, pair in enumerate(pairs):
+            if pair not in seen and pair not in here:
+                here.add(pair)
+                keep.append(i)
+        seen.update(here)
+        if len(keep) == len(pairs):
+            continue
+        removed += len(pairs) - len(keep)
+        if keep:
+            _write_table(pq.read_table(f).take(pa.array(keep)), f)
+        else:
+            f.unlink()
+    return removed
+
+
+def write_errors(output: Path, errors: list[dict[str, str]]) -> None:
+    """``OUTPUT/errors/errors.parquet`` and ``errors.csv``: this run's failures (replaced each run,
+    so a sample that succeeds on a re-run leaves the list)."""
+    folder = output / "errors"
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_table(pa.Table.from_pylist(errors, schema=ERROR_SCHEMA), folder / "errors.parquet")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["sample_id", "stage", "message"])
+    w.writeheader()
+    w.writerows(errors)
+    atomic_write_bytes(folder / "errors.csv", buf.getvalue().encode())
+
+
+@dataclass
+class Summary:
+    """The run's account, counted from what is on disk: ``inputs = written + skipped + failed``."""
+
+    inputs: int
+    written: int  # samples whose requested views were all written by this run
+    skipped: int  # samples whose requested views were already on disk
+    failed: int  # samples (or unreadable input files) with an error row
+    views: int  # (sample, view) pairs this run added to OUTPUT/views
+    seconds: float
+    output: str
+    duplicates_removed: int = 0
+    aborted: str = ""  # why the pipeline stopped early ("" = it ran to the end)
+    workers: dict[str, int] = field(default_factory=dict)  # actor (node:pid) -> samples written
+
+    @property
+    def views_per_s(self) -> float:
+        return self.views / self.seconds if self.seconds > 0 else 0.0
+
+    def line(self) -> str:
+        text = (f"generate: {self.inputs} inputs, {self.written} written, {self.skipped} skipped, "
+                f"{self.failed} failed, {self.views} views in {self.seconds:.1f} s "
+                f"({self.views_per_s:.2f} views/s) -> {self.output}")
+        return text + (f" [ABORTED: {self.aborted}]" if self.aborted else "")
+
+    def report(self) -> str:
+        """The summary line and where everything is."""
+        lines = [self.line(),
+                 f"views:    {self.output}/views   (Parquet, one row per sample and view)",
+                 f"pictures: {self.output}/pictures"]
+        if self.workers:
+            shares = ", ".join(f"{w}: {n}" for w, n in sorted(self.workers.items()))
+            lines.append(f"actors:   {len(self.workers)} ({shares} samples)")
+        if self.duplicates_removed:
+            lines.append(f"removed:  {self.duplicates_removed} duplicate view rows left by earlier runs")
+        if self.failed:
+            lines.append(f"errors:   {self.output}/errors/errors.csv ({self.failed} failed)")
+        return "\n".join(lines)
+
+    def write(self, output: Path) -> None:
+        record = {**asdict(self), "views_per_s": self.views_per_s}
+        atomic_write_bytes(output / "summary.json", json.dumps(record, indent=2).encode())

@@ -1,0 +1,165 @@
+"""The generation job's settings and plan, decided before anything is generated (no Ray).
+
+- :class:`GenerateConfig`: ``jobs/generate.py``'s settings (``conf/generate/*.yaml``); the view
+  list is parsed once, here, into :class:`~dms_ray.views.ViewSpec` s (``cfg.specs``).
+- :func:`params_key`: the identity of one view's recipe (same key = same pixels), the resume key.
+- :func:`plan_work`: per sample, the views still missing from ``OUTPUT/views``; a folder holding
+  the same views made with other parameters is refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
+from dms_ray.data.shards import ShardError
+from dms_ray.tracking import TrackingConfig
+from dms_ray.views import ViewSpec, parse_views
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """``jobs/generate.py`` settings (conf/generate/*.yaml)."""
+
+    input: str = ""  # stereo shards folder, or a dataset folder (see ``dataset``)
+    dataset: str = "auto"  # "auto", "shards", "sample", or a layout name from dms_ray.data.layouts
+    split: str | None = None  # layout split filter (e.g. "training")
+    output: str = ""
+    model: str = "tiny"  # "tiny" (bundled) or a DMS checkpoint folder
+    views: tuple[str, ...] = ("ll", "rr", "c")
+    steps: int = 20
+    scheduler: Literal["ddim", "ddpm"] = "ddim"
+    seed: int = 0
+    batch_size: int = 4  # samples per work unit: one Ray block, one actor call, one Parquet part
+    unet_batch: int = 16  # max views per UNet forward
+    actors: Literal["auto"] | int = "auto"  # auto: one per GPU, else what the CPUs allow
+    cpus_per_actor: float = 1.0
+    decode_cpus: float = 0.5  # CPU of each decode task (kept free beside the actors)
+    limit: int = 0  # 0 = all samples
+    png_tree: bool = False  # also write OUTPUT/png/<view>/<sample_id>.png
+    pictures: int = 4  # contact sheets for the first N samples (0 = none)
+    strict: bool = False
+    overwrite: bool = False
+    tracking: TrackingConfig = field(default_factory=lambda: TrackingConfig(experiment="dms-generate"))
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError("steps must be >= 1")
+        if self.batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        if self.actors != "auto" and self.actors < 0:
+            raise ValueError("actors must be 'auto' or >= 1")
+        if self.cpus_per_actor < 0 or not 0 < self.decode_cpus <= 1:
+            raise ValueError("cpus_per_actor must be >= 0 and decode_cpus in (0, 1]")
+        real = [v.name for v in self.specs.values() if not v.is_generated]  # parses: a bad name fails here
+        if real:
+            raise ValueError(f"views {real} are real views, not generated ones")
+
+    @cached_property
+    def specs(self) -> dict[str, ViewSpec]:
+        """The requested views by name, in the order given (parsed once)."""
+        return {v.name: v for v in parse_views(self.views)}
+
+
+def params_key(generator_id: str, spec: ViewSpec, steps: int, scheduler: str, seed: int) -> str:
+    """Identity of one generated view's recipe: same key = same pixels (up to float rounding)."""
+    text = json.dumps([generator_id, spec.source, spec.prompt, round(spec.rescale, 9), steps,
+                       scheduler, seed])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def view_keys(cfg: GenerateConfig, gen_id: str) -> dict[str, str]:
+    """View name -> :func:`params_key` for every requested view."""
+    return {n: params_key(gen_id, s, cfg.steps, cfg.scheduler, cfg.seed) for n, s in cfg.specs.items()}
+
+
+def generator_id(name: str) -> str:
+    """A stable id for a generator checkpoint, from its UNet files (names, sizes, first MiB),
+    without loading the weights: "tiny-<digest>" or "<folder name>-<digest>"."""
+    from dms_ray.generator.model import ASSETS
+
+    folder = ASSETS / "tiny" if name == "tiny" else Path(name)
+    unet = folder / "unet"
+    if not unet.is_dir():
+        raise FileNotFoundError(f"{folder}: no unet/ folder (not a DMS checkpoint)")
+    h = hashlib.sha256()
+    for f in sorted(unet.iterdir()):
+        if f.is_file():
+            h.update(f.name.encode())
+            h.update(str(f.stat().st_size).encode())
+            with f.open("rb") as fh:
+                h.update(fh.read(1 << 20))
+    return f"{'tiny' if name == 'tiny' else folder.name}-{h.hexdigest()[:12]}"
+
+
+def existing_views(views_dir: Path) -> dict[tuple[str, str], str]:
+    """(sample_id, view) -> params_key of what ``views_dir`` already holds."""
+    from dms_ray.generator.outputs import views_on_disk
+
+    return {pair: keys[0] for pair, keys in views_on_disk(views_dir).items()}
+
+
+def work_units(sample_ids: list[str], batch_size: int) -> list[list[str]]:
+    """The samples to do in units of ``batch_size``: each unit is one Ray block, one actor call
+    and one Parquet part, so every actor gets work and a failure re-runs one unit only."""
+    return [sample_ids[i:i + batch_size] for i in range(0, len(sample_ids), batch_size)]
+
+
+@dataclass
+class Plan:
+    """What the run will do, decided on the driver before anything is generated."""
+
+    todo: dict[str, list[str]]  # sample_id -> names of views still to generate
+    skipped: list[str]  # samples whose requested views are all written
+    errors: list[dict[str, str]]  # problems found while listing (unreadable shard files, …)
+    inputs: int
+
+
+def plan_work(sample_ids: list[str], keys: dict[str, str], have: dict[tuple[str, str], str],
+              overwrite: bool, output: Path) -> Plan:
+    """Decide per sample which views are missing; refuse to mix recipes without ``overwrite``."""
+    todo: dict[str, list[str]] = {}
+    skipped: list[str] = []
+    conflicts = []
+    for sid in sample_ids:
+        missing = []
+        for name, key in keys.items():
+            old = have.get((sid, name))
+            if old is None:
+                missing.append(name)
+            elif old != key:
+                conflicts.append((sid, name))
+        if missing:
+            todo[sid] = missing
+        else:
+            skipped.append(sid)
+    if conflicts and not overwrite:
+        sid, name = conflicts[0]
+        raise ShardError(
+            f"{output}/views already holds {len(conflicts)} view(s) made with other parameters "
+            f"(e.g. {name!r} of {sid!r}); use another --output, or --overwrite to replace them"
+        )
+    return Plan(todo, skipped, [], len(sample_ids))
+
+
+# Command-line flags of the job, each next to the config key it sets (dms_ray.cli).
+FLAGS = (
+    Flag("input", "stereo shards folder, a dataset folder (with --dataset), or a bundled sample "
+         "name: default, motorcycle, synthetic"),
+    Flag("dataset", "auto (shards, a sample name, or left/ + right/ folders), shards, sample, or a "
+         "layout: generic, kitti2012, kitti2015, kitti_raw, flyingthings3d, sintel, middlebury2014"),
+    OUTPUT, TRACKING_URI,
+    Flag("model", "'tiny' (bundled) or a DMS checkpoint folder"),
+    Flag("views", "comma-separated views, e.g. ll,rr,c,t13,t23 or positions 0.75"),
+    Flag("steps", "sampling steps (paper: 32 KITTI, 50 SceneFlow / Sintel)"),
+    Flag("scheduler", "ddim or ddpm"),
+    Flag("seed", "base seed; each (sample, view) derives its own"), Flag("limit", "only the first N samples"),
+    Flag("png_tree", "also write OUTPUT/png/<view>/<sample_id>.png", switch=True),
+    Flag("strict", "exit 1 when any sample failed", switch=True),
+    Flag("overwrite", "replace earlier outputs", switch=True),
+)

@@ -1,0 +1,221 @@
+"""The stages of the generation pipeline as plain callables over Arrow tables (no Ray).
+
+Ray Data runs them (``dms_ray.distributed.generate``); a test or a GPU box can call them
+directly:
+
+1. :class:`PrepareUnits` (CPU tasks): a work unit (a few sample ids) -> raw rows read from the
+   stereo shards or the dataset folder (:mod:`dms_ray.data.rows`); a bad sample becomes an
+   error row;
+2. :class:`ViewWriter` (one per actor): loads the generator once, runs the DMS sampler on each
+   unit, writes one Parquet part per unit (plus an optional PNG tree and contact sheets) and
+   returns one status row per sample. A write that fails (disk full, …) becomes error rows for
+   that unit; the other units go on.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dms_ray.data.codec import encode_png
+from dms_ray.data.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw, view_row
+from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample
+from dms_ray.generator.outputs import write_part
+from dms_ray.generator.plan import GenerateConfig, generator_id, view_keys
+from dms_ray.generator.sampler import StereoInput
+
+SHARD_COLUMNS = ["sample_id", "left", "right", "height", "width", "disp_left"]
+
+STATUS_SCHEMA = pa.schema([
+    ("sample_id", pa.string()), ("status", pa.string()), ("stage", pa.string()),
+    ("message", pa.string()), ("views", pa.int32()), ("seconds", pa.float64()),
+    ("worker", pa.string()),
+])
+
+
+def status_row(sid: str, status: str, stage: str, message: str, views: int = 0,
+               seconds: float = 0.0, worker: str = "") -> dict[str, Any]:
+    return {"sample_id": sid, "status": status, "stage": stage, "message": message,
+            "views": views, "seconds": seconds, "worker": worker}
+
+
+def worker_name() -> str:
+    """``host:pid`` of this process (which actor did the work)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+class PrepareUnits:
+    """Batch fn: work-unit numbers (column ``unit``) -> raw rows of their samples, in order.
+
+    ``sources`` maps each sample to its shard file (``loader is None``) or to a dataset-layout
+    reference that ``loader`` turns into a sample. A bad sample or an unreadable file becomes an
+    error row, never an exception."""
+
+    def __init__(self, units: list[list[str]], todo: dict[str, list[str]], sources: dict[str, Any],
+                 loader: Callable[[Any], StereoSample] | None = None) -> None:
+        self.units = units
+        self.todo = todo
+        self.sources = sources
+        self.loader = loader
+
+    def __call__(self, batch: dict[str, Any]) -> pa.Table:
+        rows = []
+        for unit in batch["unit"]:
+            rows.extend(self._unit(self.units[int(unit)]))
+        return pa.Table.from_pylist(rows, schema=RAW_SCHEMA)
+
+    def _unit(self, ids: list[str]) -> list[dict[str, Any]]:
+        loaded: dict[str, dict[str, Any]] = {}
+        if self.loader is None:
+            by_file: dict[str, list[str]] = {}
+            for sid in ids:
+                by_file.setdefault(str(self.sources[sid]), []).append(sid)
+            for f, fids in by_file.items():
+                loaded.update(self._from_shard(f, fids))
+        else:
+            for sid in ids:
+                try:
+                    loaded[sid] = raw_row(self.loader(self.sources[sid]), ",".join(self.todo[sid]))
+                except Exception as exc:  # a bad sample is recorded, never fatal
+                    loaded[sid] = error_row(sid, ",".join(self.todo[sid]), str(exc))
+        return [loaded[sid] for sid in ids]
+
+    def _from_shard(self, file: str, ids: list[str]) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        try:
+            table = pq.read_table(file, columns=SHARD_COLUMNS, filters=[("sample_id", "in", ids)])
+            rows = table.to_pylist()
+        except Exception as exc:  # pyarrow raises several types for a damaged file
+            return {sid: error_row(sid, ",".join(self.todo[sid]), f"{file}: unreadable: {exc}")
+                    for sid in ids}
+        for row in rows:
+            sid = str(row["sample_id"])
+            if sid in out or sid not in self.todo:
+                continue
+            try:
+                out[sid] = raw_row(decode_sample(row, with_views=False), ",".join(self.todo[sid]))
+            except Exception as exc:
+                out[sid] = error_row(sid, ",".join(self.todo[sid]), str(exc))
+        for sid in ids:
+            if sid not in out:
+                out[sid] = error_row(sid, ",".join(self.todo[sid]), f"{file}: sample not found")
+        return out
+
+
+class ViewWriter:
+    """Loads the generator once, then per batch of raw rows generates the views still to do,
+    writes them as one Parquet part atomically and returns status rows (``STATUS_SCHEMA``)."""
+
+    def __init__(self, cfg: GenerateConfig, picture_ids: frozenset[str], device: str | None = None,
+                 gen_id: str | None = None) -> None:
+        import torch
+
+        from dms_ray.generator.model import load
+        from dms_ray.generator.sampler import DMSGenerator
+
+        self.cfg = cfg
+        self.output = Path(cfg.output)
+        dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        self.model = load(cfg.model)
+        if dev != "cpu":
+            self.model.to(dev)
+        self.generator = DMSGenerator(self.model, max_batch=cfg.unet_batch)
+        self.specs = cfg.specs
+        self.gen_id = gen_id or generator_id(cfg.model)
+        self.keys = view_keys(cfg, self.gen_id)
+        self.picture_ids = picture_ids
+        self.worker = worker_name()
+
+    def __call__(self, batch: pa.Table) -> pa.Table:
+        status: list[dict[str, Any]] = []
+        good: list[tuple[StereoSample, list[str]]] = []
+        for row in batch.to_pylist():
+            if row["error"]:
+                status.append(status_row(row["sample_id"], "failed", "decode", row["error"],
+                                         worker=self.worker))
+            else:
+                good.append((sample_from_raw(row), row["views_todo"].split(",")))
+        if good:
+            status.extend(self._generate(good))
+        return pa.Table.from_pylist(status, schema=STATUS_SCHEMA)
+
+    def _generate(self, items: list[tuple[StereoSample, list[str]]]) -> list[dict[str, Any]]:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        # Views are grouped by the sample's to-do set so one call serves identical requests.
+        groups: dict[tuple[str, ...], list[StereoSample]] = {}
+        for sample, names in items:
+            groups.setdefault(tuple(names), []).append(sample)
+        results: dict[str, dict[str, np.ndarray]] = {}
+        failed: dict[str, str] = {}
+        for names, samples in groups.items():
+            try:
+                out = self.generator.generate_batch(
+                    [StereoInput(s.left, s.right, s.sample_id) for s in samples],
+                    [self.specs[n] for n in names], steps=cfg.steps, seed=cfg.seed,
+                    scheduler=cfg.scheduler,
+                )
+                results.update({s.sample_id: o for s, o in zip(samples, out)})
+            except Exception as exc:  # one failing group must not lose the others
+                for s in samples:
+                    failed[s.sample_id] = f"{type(exc).__name__}: {exc}"
+        rows: list[dict[str, Any]] = []
+        done: list[tuple[StereoSample, list[str]]] = []
+        status = []
+        seconds = (time.perf_counter() - t0) / max(1, len(items))
+        for sample, names in items:
+            sid = sample.sample_id
+            if sid in failed:
+                status.append(status_row(sid, "failed", "generate", failed[sid], worker=self.worker))
+                continue
+            for n in names:
+                img = results[sid][n]
+                rows.append(view_row(sid, n, self.specs[n].position, encode_png(img), img.shape[0],
+                                     img.shape[1], self.gen_id, cfg.steps, cfg.scheduler, cfg.seed,
+                                     self.keys[n]))
+            done.append((sample, names))
+        try:
+            if rows:
+                write_part(self.output / "views", rows)
+        except OSError as exc:  # disk full, permissions, …: this unit fails, the others go on
+            message = f"{type(exc).__name__}: {exc}"
+            return status + [status_row(s.sample_id, "failed", "write", message, worker=self.worker)
+                             for s, _ in done]
+        for sample, names in done:
+            try:  # optional files: a failure is reported, the views stay written
+                self._extras(sample, {n: results[sample.sample_id][n] for n in names})
+                stage, message = "", ""
+            except OSError as exc:
+                stage, message = "pictures", f"{type(exc).__name__}: {exc}"
+            status.append(status_row(sample.sample_id, "written", stage, message, len(names), seconds,
+                                     self.worker))
+        return status
+
+    def _extras(self, sample: StereoSample, generated: dict[str, np.ndarray]) -> None:
+        if self.cfg.png_tree:
+            for n, img in generated.items():
+                atomic_write_bytes(self.output / "png" / n / f"{sample.sample_id}.png", encode_png(img))
+        if sample.sample_id in self.picture_ids:
+            self._pictures(sample, generated)
+
+    def _pictures(self, sample: StereoSample, generated: dict[str, np.ndarray]) -> None:
+        from dms_ray import pictures
+
+        views = {"l": sample.left, "r": sample.right, **generated}
+        positions = {"l": 0.0, "r": 1.0, **{n: self.specs[n].position for n in generated}}
+        safe = sample.sample_id.replace("/", "__")
+        folder = self.output / "pictures"
+        atomic_write_bytes(folder / f"{safe}_views.png",
+                           encode_png(pictures.view_sheet(views, positions=positions)))
+        if sample.disp_left is not None and np.isfinite(sample.disp_left).any():
+            sheet = pictures.warp_sheet({n: v for n, v in views.items() if n != "l"}, positions,
+                                        sample.disp_left, sample.left)
+            atomic_write_bytes(folder / f"{safe}_warped.png", encode_png(sheet))

@@ -1,0 +1,118 @@
+"""The generation job as it fails on a cluster: processes killed mid-run on real local Ray
+clusters (one or two nodes), the driver run as ``jobs/generate.py``. Done means every
+(sample, view) is on disk exactly once and ``summary.json`` says what the folder holds."""
+
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+
+import pytest
+from local_cluster import LocalCluster, wait_for
+
+from dms_ray.data.shards import part_files, read_table
+from dms_ray.data.synthetic_set import write_synthetic_shards
+
+pytestmark = [pytest.mark.faults, pytest.mark.ray]
+
+VIEWS = ("ll", "rr")
+N = 16
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("faults") / "shards"
+    write_synthetic_shards(folder, N, 48, 96, seed=3)
+    return folder
+
+
+def _args(shards: Path, out: Path, *extra: str) -> list[str]:
+    return ["jobs/generate.py", "--input", str(shards), "--output", str(out), "--views", ",".join(VIEWS),
+            "--steps", "6", "batch_size=2", "pictures=0", "tracking.enabled=no", *extra]
+
+
+def _parts(out: Path) -> int:
+    views = out / "views"
+    return len(part_files(views)) if views.is_dir() else 0
+
+
+def assert_exactly_once(out: Path) -> dict:
+    """Every (sample, view) once, nothing left half-written, and the summary equals the folder."""
+    table = read_table(out / "views", columns=["sample_id", "view"])
+    pairs = list(zip(table.column("sample_id").to_pylist(), table.column("view").to_pylist()))
+    assert len(pairs) == len(set(pairs)), f"duplicate rows: {len(pairs) - len(set(pairs))}"
+    assert len(set(pairs)) == N * len(VIEWS)
+    assert not list(out.rglob("*.tmp")), "temporary files left behind"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["failed"] == 0 and summary["aborted"] == ""
+    assert summary["written"] + summary["skipped"] == summary["inputs"] == N
+    return summary
+
+
+@pytest.fixture(scope="module")
+def one_node():
+    cluster = LocalCluster([2]).start()
+    yield cluster
+    cluster.stop()
+
+
+def test_killed_actor_is_replaced_and_its_unit_written_once(one_node, shards, tmp_path):
+    out = tmp_path / "out"
+    job = one_node.run_job(_args(shards, out, "actors=1"))
+    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
+    assert one_node.kill("MapBatches(ViewWriter)") >= 1  # SIGKILL the generating actor
+    log, _ = job.communicate(timeout=600)
+    assert job.returncode == 0, log
+    summary = assert_exactly_once(out)
+    assert summary["views"] == N * len(VIEWS) and summary["written"] == N
+
+
+def test_killed_driver_then_rerun_completes_without_duplicates(one_node, shards, tmp_path):
+    out = tmp_path / "out"
+    job = one_node.run_job(_args(shards, out, "actors=1"))
+    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
+    job.send_signal(signal.SIGKILL)
+    job.wait(timeout=60)
+    done_before = _parts(out)
+    again = one_node.run_job(_args(shards, out, "actors=1"))
+    log, _ = again.communicate(timeout=600)
+    assert again.returncode == 0, log
+    summary = assert_exactly_once(out)
+    assert summary["skipped"] >= 2 * done_before - 2  # what the killed run wrote is kept
+    assert summary["written"] == N - summary["skipped"]
+
+
+@pytest.fixture(scope="module")
+def two_nodes():
+    cluster = LocalCluster([1, 1]).start()
+    yield cluster
+    cluster.stop()
+
+
+def test_two_nodes_two_actors_both_generate(two_nodes, shards, tmp_path):
+    out = tmp_path / "out"
+    job = two_nodes.run_job(_args(shards, out, "actors=2", "cpus_per_actor=0.5"))
+    log, _ = job.communicate(timeout=600)
+    assert job.returncode == 0, log
+    summary = assert_exactly_once(out)
+    assert len(summary["workers"]) == 2, summary["workers"]
+    assert all(n >= 2 for n in summary["workers"].values()), summary["workers"]  # a real share each
+
+
+def test_actors_that_leave_no_room_for_decoding_are_refused_not_hung(two_nodes, shards, tmp_path):
+    job = two_nodes.run_job(_args(shards, tmp_path / "out", "actors=2", "cpus_per_actor=1"))
+    log, _ = job.communicate(timeout=300)
+    assert job.returncode != 0
+    assert "would wait forever" in log and "What fits: actors=1" in log, log
+
+
+def test_lost_node_costs_only_a_rerun_of_its_units(two_nodes, shards, tmp_path):
+    out = tmp_path / "out"
+    job = two_nodes.run_job(_args(shards, out, "actors=2", "cpus_per_actor=0.5"))
+    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
+    assert two_nodes.kill_node(1) == 1  # the second node's raylet
+    log, _ = job.communicate(timeout=600)
+    assert job.returncode == 0, log
+    summary = assert_exactly_once(out)
+    assert summary["written"] == N

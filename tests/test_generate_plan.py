@@ -1,0 +1,85 @@
+"""The generation job's decisions without a cluster: actor planning, work units, part names,
+duplicate removal and the account from disk."""
+
+from __future__ import annotations
+
+import pyarrow.parquet as pq
+import pytest
+
+from dms_ray.config import load_config
+from dms_ray.data.shards import read_table
+from dms_ray.distributed.generate import ResourceError, plan_actors
+from dms_ray.generator.outputs import part_name, remove_duplicate_views, views_on_disk, write_part
+from dms_ray.generator.plan import GenerateConfig, work_units
+
+
+def cfg(**kw) -> GenerateConfig:
+    return load_config(GenerateConfig, None, [f"{k}={v}" for k, v in kw.items()])
+
+
+def cpu_nodes(*cpus: float) -> list[dict[str, float]]:
+    return [{"CPU": c, "GPU": 0.0} for c in cpus]
+
+
+def test_auto_actors_on_cpus_leave_room_for_the_decode_tasks():
+    assert plan_actors(cfg(), cpu_nodes(2), units=10) == (1, {"num_cpus": 1.0})
+    assert plan_actors(cfg(), cpu_nodes(4, 4), units=10)[0] == 7  # 8 CPUs, 0.5 kept for decoding
+    assert plan_actors(cfg(), cpu_nodes(4, 4), units=3)[0] == 3  # never more actors than units
+    assert plan_actors(cfg(cpus_per_actor=0.5), cpu_nodes(1, 1), units=8)[0] == 3
+
+
+def test_auto_actors_on_gpus_take_one_gpu_each():
+    nodes = [{"CPU": 8.0, "GPU": 2.0}, {"CPU": 8.0, "GPU": 0.0}]  # a mixed cluster
+    n, res = plan_actors(cfg(), nodes, units=10)
+    assert (n, res) == (2, {"num_cpus": 1.0, "num_gpus": 1})
+
+
+def test_more_actors_than_gpus_is_refused():
+    with pytest.raises(ResourceError, match="one GPU each; the cluster has 2"):
+        plan_actors(cfg(actors=3), [{"CPU": 8.0, "GPU": 2.0}], units=10)
+
+
+@pytest.mark.parametrize("actors,cpus,hint", [(2, 1.0, "actors=1"), (2, 0.75, "actors=1"),
+                                              (1, 1.0, "cpus_per_actor <= 0.5")])
+def test_actors_that_starve_the_decode_tasks_are_refused_with_what_fits(actors, cpus, hint):
+    nodes = cpu_nodes(1, 1) if actors == 2 else cpu_nodes(1)
+    with pytest.raises(ResourceError, match="would wait forever") as err:
+        plan_actors(cfg(actors=actors, cpus_per_actor=cpus), nodes, units=8)
+    assert f"What fits: {hint}" in str(err.value)
+
+
+def test_two_half_cpu_actors_fit_two_one_cpu_nodes_packed_or_spread():
+    assert plan_actors(cfg(actors=2, cpus_per_actor=0.5), cpu_nodes(1, 1), units=8)[0] == 2
+
+
+def test_work_units_cover_every_sample_once():
+    ids = [f"s{i}" for i in range(11)]
+    units = work_units(ids, 4)
+    assert [len(u) for u in units] == [4, 4, 3] and sum(units, []) == ids
+
+
+def _row(sid: str, view: str, key: str = "k") -> dict:
+    return {"sample_id": sid, "view": view, "position": -1.0, "image": b"png", "height": 1, "width": 1,
+            "generator": "g", "steps": 1, "scheduler": "ddim", "seed": 0, "params_key": key}
+
+
+def test_a_part_is_named_by_its_content(tmp_path):
+    a = write_part(tmp_path, [_row("s1", "ll"), _row("s2", "ll")])
+    b = write_part(tmp_path, [_row("s2", "ll"), _row("s1", "ll")])  # the same unit, run again
+    assert a == b and len(list(tmp_path.glob("*.parquet"))) == 1
+    assert part_name([("s1", "ll", "k")]) != part_name([("s1", "ll", "other")])
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_duplicates_left_by_an_older_run_are_removed_once(tmp_path):
+    # two random-named parts holding the same batch, as older versions wrote them
+    for name in ("part-a.parquet", "part-b.parquet"):
+        write_part(tmp_path, [_row("s1", "ll"), _row("s1", "rr")]).rename(tmp_path / name)
+    write_part(tmp_path, [_row("s1", "ll"), _row("s2", "ll")])
+    assert remove_duplicate_views(tmp_path) == 3
+    pairs = views_on_disk(tmp_path)
+    assert sorted(pairs) == [("s1", "ll"), ("s1", "rr"), ("s2", "ll")]
+    assert all(len(keys) == 1 for keys in pairs.values())
+    assert remove_duplicate_views(tmp_path) == 0
+    assert read_table(tmp_path).num_rows == 3
+    assert all(pq.read_table(f).num_rows for f in tmp_path.glob("*.parquet"))
