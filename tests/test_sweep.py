@@ -456,10 +456,14 @@ def test_missing_plugin_fails_once_without_retries_and_the_job_exits_1(tmp_path,
     from jobs.sweep import main
 
     out = tmp_path / "out"
-    code = main(["--config", str(CONF / "debug.yaml"), "--tracking-uri", mlflow_uri,
+    config = tmp_path / "faults.yaml"  # the debug sweep, smaller: 2 steps, both trials at once
+    config.write_text(f"_base_: {CONF / 'debug.yaml'}\n"
+                      "depth: {train: {max_steps: 2, eval_every: 2, log_every: 2}}\n"
+                      "resources: {cpus_per_trial: 0.5, reserve_cpus: 0.5}\n")
+    code = main(["--config", str(config), "--tracking-uri", mlflow_uri,
                  "--output", str(out), "--no-compare", "max_failures=2",
                  "space.backbone=[stereonet, 'no_such_pkg.mod:make']", "space.views=[[r]]",
-                 "data.synthetic.num=8"])  # debug.yaml: 6 steps, tiny backbones
+                 "data.synthetic.num=8"])
     stdout, stderr = capsys.readouterr()
     assert code == 1, stdout + stderr
     (run_dir,) = out.glob("debug_*")

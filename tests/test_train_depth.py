@@ -120,6 +120,36 @@ def test_a_few_steps_lower_the_loss_on_a_fixed_batch(shards, backbone):
     assert np.mean(losses[-2:]) < losses[0] * 0.95, losses
 
 
+def test_pasmnet_trains_with_its_published_losses(shards):
+    torch.manual_seed(0)
+    model = build_backbone("pasmnet", **{**tiny_kwargs("pasmnet"), "max_disp": 16})
+    batch = fixed_batch(shards)
+    state = StepState(torch.optim.Adam(model.parameters(), lr=2e-3))
+    cfg = LossConfig(kind="pasmnet")
+    logs = [train_step(model, batch, state, cfg, None, 1.0) for _ in range(6)]
+    assert all(np.isfinite(x["loss"]) for x in logs)
+    assert {"pam_cycle", "pam_photometric", "pam_smoothness"} <= set(logs[0])
+    assert ("dms_min" in logs[0]) == (len(batch["views"]) > 1)
+    assert np.mean([x["loss"] for x in logs[-2:]]) < logs[0]["loss"], [x["loss"] for x in logs]
+    with pytest.raises(Exception, match="pasmnet backbone"):
+        train_step(build_backbone("stereonet", **tiny_kwargs("stereonet")), batch,
+                   StepState(torch.optim.Adam(model.parameters())), cfg, None, 1.0)
+
+
+def test_scales_are_averaged_equally_by_default_as_in_monodepth2():
+    from dms_ray.depth.losses import multiscale_loss
+
+    left = torch.rand(1, 3, 16, 32)
+    views = {1.0: torch.rand(1, 3, 16, 32)}
+    disps = [torch.full((1, 1, 16 // 2**i, 32 // 2**i), 2.0 / 2**i) for i in range(3)]
+    equal, ex = multiscale_loss(left, views, disps, smoothness_weight=0.0)
+    halving, _ = multiscale_loss(left, views, disps, smoothness_weight=0.0, scale_weighting="halving")
+    pe = torch.tensor(ex["photometric"])
+    assert torch.isclose(equal, pe.mean(), atol=1e-5)
+    assert torch.isclose(halving, (pe * torch.tensor([1.0, 0.5, 0.25])).sum(), atol=1e-5)
+    assert LossConfig().scale_weighting == "equal"
+
+
 class ConstantDisparity(torch.nn.Module):
     """A 'network' answering a constant disparity (known-answer evaluation)."""
 
@@ -296,3 +326,16 @@ def test_every_shipped_config_loads():
         (320, 960), 8, 1e-4, 192.0)
     tiny = load_config(DepthConfig, CONF / "synthetic_tiny.yaml")
     assert not hasattr(build_model(tiny), "module") and tiny.model.tiny
+
+
+def test_model_init_weights_starts_from_a_local_state_dict(shards, tmp_path):
+    cfg = tiny_cfg(shards, tmp_path / "out")
+    donor = build_model(cfg)
+    with torch.no_grad():
+        for p in donor.parameters():
+            p.fill_(0.125)
+    torch.save(donor.state_dict(), tmp_path / "w.pt")
+    model = build_model(replace(cfg, **{"model.init_weights": str(tmp_path / "w.pt")}))
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), donor.state_dict().values()))
+    with pytest.raises(Exception, match="missing.pt"):
+        build_model(replace(cfg, **{"model.init_weights": str(tmp_path / "missing.pt")}))

@@ -6,7 +6,7 @@ Plain frozen dataclasses (no torch, no Ray), loaded with :func:`dms_ray.config.l
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
 from dms_ray.tracking import TrackingConfig
@@ -50,12 +50,15 @@ class DataConfig:
 class ModelConfig:
     """backbone: a registered name or ``package.module:callable``; tiny: start from the
     backbone's tiny preset (CPU tests, debug); kwargs: builder arguments (override the preset);
-    max_disp: px at input resolution (paper 192), given to registered builders."""
+    max_disp: px at input resolution (paper 192), given to registered builders; init_weights: a
+    local state dict (.pt / .pth / .safetensors; torchvision ResNet-18 keys for monodepth2's
+    encoder) to start from, "" = random init. Nothing is downloaded."""
 
     backbone: str = "stereonet"
     tiny: bool = False
     kwargs: dict[str, Any] = field(default_factory=dict)
     max_disp: float = 192.0
+    init_weights: str = ""
 
     def __post_init__(self) -> None:
         if "max_disp" in self.kwargs:
@@ -133,6 +136,13 @@ class LossConfig:
     sequence_gamma: backbones with several iterates (RAFT-Stereo's GRU steps, GwcNet's
         hourglasses in training mode) add ``gamma**(N-1-i)``-weighted full-resolution losses of
         the earlier iterates (RAFT-Stereo's sequence loss); 0 = only the final output.
+    scale_weighting: ``equal`` (Monodepth2: the scales are averaged) or ``halving`` (scale i
+        weighted 0.5**i).
+    kind: ``dms_min`` (the DMS per-pixel minimum over the views used) or ``pasmnet`` (PASMnet's
+        own published losses on the real right view — photometric with the valid mask,
+        smoothness, PAM photometric / cycle / smoothness — plus, when the batch has further
+        views, the DMS minimum over all of them); ``pasmnet`` needs the pasmnet backbone and
+        ``r`` among the views.
     """
 
     alpha: float = 0.85
@@ -140,6 +150,8 @@ class LossConfig:
     automask: bool = False
     scales: int = 4
     sequence_gamma: float = 0.9
+    scale_weighting: Literal["equal", "halving"] = "equal"
+    kind: Literal["dms_min", "pasmnet"] = "dms_min"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.alpha <= 1.0:

@@ -116,12 +116,13 @@ def build_model(cfg: DepthConfig) -> torch.nn.Module:
     """The backbone: tiny preset (optional) + ``model.kwargs``; registered builders also get
     ``max_disp``. A plug-in (``module:callable``) gets only ``model.kwargs``."""
     name = cfg.model.backbone
+    init = cfg.model.init_weights or None
     if ":" in name:
-        return build_backbone(name, **cfg.model.kwargs)
+        return build_backbone(name, init_weights=init, **cfg.model.kwargs)
     kwargs = tiny_kwargs(name) if cfg.model.tiny else {}
     kwargs.update(cfg.model.kwargs)
     kwargs["max_disp"] = cfg.model.max_disp
-    return build_backbone(name, **kwargs)
+    return build_backbone(name, init_weights=init, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------

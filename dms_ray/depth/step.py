@@ -75,9 +75,11 @@ def depth_loss(model_out: Mapping[str, Any], batch: Batch, cfg: LossConfig
     """Self-supervised loss of one batch: min reprojection over ``batch["views"]`` + smoothness.
 
     The first ``cfg.scales`` entries of ``model_out["disp_scales"]`` (px of their own
-    resolution) go through :func:`losses.multiscale_loss` (upsampled to full resolution, weights
-    ``1/2**i``, smoothness ``cfg.smoothness / 2**i``). Earlier iterates of iterative networks add
-    ``cfg.sequence_gamma**(N-1-i)`` times their full-resolution minimum reprojection loss.
+    resolution) go through :func:`losses.multiscale_loss` (upsampled to full resolution, scales
+    weighted as ``cfg.scale_weighting`` says, smoothness ``cfg.smoothness / 2**i``). Earlier
+    iterates of iterative networks add ``cfg.sequence_gamma**(N-1-i)`` times their
+    full-resolution minimum reprojection loss. ``cfg.kind == "pasmnet"`` uses PASMnet's own
+    losses on the real right view instead (plus the minimum over all views when there are more).
     Everything is computed in float32 (outside autocast).
 
     Returns:
@@ -88,9 +90,12 @@ def depth_loss(model_out: Mapping[str, Any], batch: Batch, cfg: LossConfig
     views = {float(s): v.float() for s, v in batch["views"].items()}
     if not views:
         raise TrainingInputError("depth_loss: the batch has no views to warp")
+    if cfg.kind == "pasmnet":
+        return _pasmnet_loss(model_out, left, views, cfg)
     scales = [d.float() for d in model_out["disp_scales"][: cfg.scales]]
     total, extras = multiscale_loss(left, views, scales, smoothness_weight=cfg.smoothness,
-                                    automask=cfg.automask, alpha=cfg.alpha)
+                                    automask=cfg.automask, alpha=cfg.alpha,
+                                    scale_weighting=cfg.scale_weighting)
     iters = list(model_out.get("disp_iters") or [])
     if cfg.sequence_gamma > 0 and len(iters) > 1:
         n = len(iters)
@@ -103,6 +108,26 @@ def depth_loss(model_out: Mapping[str, Any], batch: Batch, cfg: LossConfig
     smooth = extras["smoothness"]
     logs = {"loss": float(total.detach()), "photometric": float(photometric[0]),
             "smoothness": float(smooth[0])}
+    return total, logs
+
+
+def _pasmnet_loss(model_out: Mapping[str, Any], left: torch.Tensor, views: dict[float, torch.Tensor],
+                  cfg: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """PASMnet's published losses (Wang et al., TPAMI 2020) with the real right view; the DMS
+    minimum over every view is added when the batch has views beyond ``r``."""
+    from dms_ray.depth.backbones.pasmnet_losses import pasmnet_loss
+
+    if 1.0 not in views:
+        raise TrainingInputError("loss.kind=pasmnet needs the real right view r in data.use")
+    if "pam" not in model_out:
+        raise TrainingInputError("loss.kind=pasmnet needs the pasmnet backbone (its attention maps)")
+    total, logs = pasmnet_loss(model_out, left, views[1.0].float())
+    if len(views) > 1:
+        pe, _ = min_reprojection_loss(left, views, model_out["disp"].float(), automask=cfg.automask,
+                                      alpha=cfg.alpha)
+        total = total + pe
+        logs["dms_min"] = float(pe.detach())
+    logs["loss"] = float(total.detach())
     return total, logs
 
 
