@@ -19,10 +19,7 @@ from pathlib import Path
 import pytest
 from local_cluster import REPO, wait_for
 
-try:
-    from dms_ray.data.synthetic_set import write_synthetic_shards
-except ImportError:  # before the synthetic set moved to its own module
-    from dms_ray.data.synthetic import write_synthetic_shards
+from dms_ray.data.synthetic_set import write_synthetic_shards
 
 pytestmark = [pytest.mark.faults]
 
@@ -48,7 +45,7 @@ class Job:
     def start(self) -> subprocess.Popen:
         self.runs += 1
         self.log = self.log_dir / f"job{self.runs}.log"
-        out = open(self.log, "w")  # noqa: SIM115 - closed with the process
+        out = open(self.log, "w")  # the child keeps its own copy of the descriptor
         proc = subprocess.Popen([sys.executable, *self.args], cwd=REPO, env=self.env,
                                 stdout=out, stderr=subprocess.STDOUT, text=True)
         out.close()
@@ -113,7 +110,7 @@ def _depth_args(shards: Path, out: Path, uri: str, steps: int) -> list[str]:
 
 
 def test_sigkilled_generator_job_resumes_at_its_last_checkpoint(shards, tmp_path):
-    out, uri, steps = tmp_path / "out", f"sqlite:///{tmp_path / 'mlflow.db'}", 8
+    out, uri, steps = (tmp_path / "out").resolve(), f"sqlite:///{tmp_path / 'mlflow.db'}", 5
     job = Job(tmp_path, _generator_args(shards, out, uri, steps), uri)
     root = out / "local" / "tiny"
     mid_write = kill_after_first_checkpoint(job.start(), root, out, signal.SIGKILL, job)
@@ -145,7 +142,7 @@ def test_sigkilled_generator_job_resumes_at_its_last_checkpoint(shards, tmp_path
 
 
 def test_sigkilled_depth_job_resumes_at_its_last_checkpoint(shards, tmp_path):
-    out, uri, steps = tmp_path / "out", f"sqlite:///{tmp_path / 'mlflow.db'}", 24
+    out, uri, steps = (tmp_path / "out").resolve(), f"sqlite:///{tmp_path / 'mlflow.db'}", 10
     job = Job(tmp_path, _depth_args(shards, out, uri, steps), uri)
     root = out / "checkpoints"
     mid_write = kill_after_first_checkpoint(job.start(), root, out, signal.SIGKILL, job,

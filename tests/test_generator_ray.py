@@ -34,3 +34,5 @@ def test_two_worker_torch_trainer_trains_checkpoints_and_resumes(ray_cluster, tm
     again = run_ray(load_config(GeneratorJobConfig, "conf/generator/tiny.yaml",
                                 [*items, "train.max_steps=3", "checkpoint.every_steps=1"]))
     assert read_global_step(again["checkpoint"]) == 3
+    # checkpoints were staged inside the output and their staging folders removed after Ray copied them
+    assert not list((tmp_path / "out").rglob(".staging-*"))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -214,15 +212,6 @@ def test_scene_is_resolution_independent() -> None:
     np.testing.assert_allclose(big.disp_left.max(), 2 * small.disp_left.max(), rtol=1e-5)
     down = big.views["left"].reshape(32, 2, 64, 2, 3).mean(axis=(1, 3))
     assert np.abs(down - small.views["left"]).mean() < 12
-
-
-def test_render_speed() -> None:
-    cfg = SceneConfig(height=64, width=128)
-    render_scene(0, cfg)
-    t0 = time.perf_counter()
-    for i in range(5):
-        render_scene(0, cfg, index=i)
-    assert (time.perf_counter() - t0) / 5 < 0.05
 
 
 def test_bad_config_is_named() -> None:

@@ -312,6 +312,7 @@ def test_ray_train_two_workers_and_resume(shards, tmp_path, ray_cluster, mlflow_
     again = train_depth(replace(cfg, **{"train.max_steps": 3}))
     assert again["start_step"] == 2 and again["global_step"] == 3
     assert result["mlflow_run_id"] and again["mlflow_run_id"] == result["mlflow_run_id"]
+    assert not list(out.rglob(".staging-*"))  # staged in the output, removed once Ray copied them
 
 
 def test_every_shipped_config_loads():

@@ -17,12 +17,8 @@ import torch
 from dms_ray import tracking
 from dms_ray.config import load_config, replace
 from dms_ray.data.shards import read_table
+from dms_ray.data.synthetic_set import write_synthetic_shards
 from dms_ray.staging import STAGING_PREFIX, commit_folder, staging_folder
-
-try:
-    from dms_ray.data.synthetic_set import write_synthetic_shards
-except ImportError:  # before the synthetic set moved to its own module
-    from dms_ray.data.synthetic import write_synthetic_shards
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
