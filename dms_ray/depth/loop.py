@@ -85,7 +85,9 @@ class TrainContext(Protocol):
         ...
 
     def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
-        """See :class:`ReportFn` (on Ray Train this call is the workers' barrier)."""
+        """See :class:`ReportFn` (on Ray Train this call is the workers' barrier). Rank 0's
+        ``checkpoint_dir`` is a staging folder inside the output: move it away or copy it
+        during the call; what is left of it afterwards is removed."""
         ...
 
 
