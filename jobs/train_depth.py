@@ -31,8 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     except (DepthDataError, ShardError) as exc:
         return fail("train_depth", exc)
     except tracking.Interrupted as exc:
-        print(f"train_depth: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return fail("train_depth", exc, exc.exit_code)
     print(summary_line(result))
     return 0
 

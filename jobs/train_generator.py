@@ -4,21 +4,17 @@
         --data /data/shards/kitti15 --output /runs/generator model.pretrained=/models/sd2
 
 Re-running the same command resumes from the latest checkpoint in --output. --export DIR then
-writes the latest checkpoint's inference model (EMA UNet, fp16) to DIR; --make-tiny-data DIR
-first writes the bundled tiny model's training shards to DIR (if absent) and trains on them.
-SIGTERM/SIGINT stop it cleanly: the MLflow run ends KILLED, exit status 143/130."""
+writes the inference model (EMA UNet, fp16) to DIR; --make-tiny-data DIR trains on the bundled
+tiny model's training shards (written there if absent). SIGTERM: the MLflow run ends KILLED."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 from dms_ray import tracking
-from dms_ray.cli import config_from_args, job_parser
+from dms_ray.cli import config_from_args, fail, job_parser
 from dms_ray.distributed.train_generator import run
 from dms_ray.generator.checkpoints import export_model
 from dms_ray.generator.config import FLAGS, GeneratorJobConfig
-from dms_ray.generator.tiny_data import write_tiny_training_data
+from dms_ray.generator.tiny_data import tiny_training_shards
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,20 +22,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--make-tiny-data", metavar="DIR", help="write the tiny training set, train on it")
     parser.add_argument("--export", metavar="DIR", help="export the final model to DIR")
     args = parser.parse_args(argv)
-    if args.make_tiny_data:
-        root = Path(args.make_tiny_data)
-        if not (root / "synthetic").is_dir():  # written once, reused
-            write_tiny_training_data(root)
-        args.overrides.insert(0, f"data.shards=[{root / 'synthetic'}, {root / 'middlebury'}]")
+    if args.make_tiny_data:  # written once, reused
+        args.overrides.insert(0, tiny_training_shards(args.make_tiny_data))
     cfg = config_from_args(GeneratorJobConfig, args, FLAGS)
     try:
         with tracking.stop_signals():  # SIGTERM unwinds like Ctrl-C: the MLflow run ends KILLED
             result = run(cfg)
     except tracking.Interrupted as exc:
-        print(f"train_generator: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return fail("train_generator", exc, exc.exit_code)
     print(f"done: global_step {int(result.get('global_step', 0))}, checkpoint {result.get('checkpoint')}")
-    if args.export and result.get("checkpoint"):  # the inference model: EMA UNet, fp16
+    if args.export and result.get("checkpoint"):
         print(f"exported to {export_model(result['checkpoint'], args.export)}")
     return 0
 

@@ -63,3 +63,12 @@ def write_tiny_training_data(output: str | Path, num_synthetic: int = 6000, seed
     write_stereo_shards(middlebury_crops(num_middlebury, seed=seed), mid, rows_per_file=256,
                         overwrite=overwrite)
     return [syn, mid]
+
+
+def tiny_training_shards(folder: str | Path) -> str:
+    """The ``data.shards=[…]`` override for the tiny model's training set in ``folder``, written
+    there first when it is missing."""
+    root = Path(folder)
+    if not (root / "synthetic").is_dir():
+        write_tiny_training_data(root)
+    return f"data.shards=[{root / 'synthetic'}, {root / 'middlebury'}]"
