@@ -144,7 +144,7 @@ def test_scales_are_averaged_equally_by_default_as_in_monodepth2():
     disps = [torch.full((1, 1, 16 // 2**i, 32 // 2**i), 2.0 / 2**i) for i in range(3)]
     equal, ex = multiscale_loss(left, views, disps, smoothness_weight=0.0)
     halving, _ = multiscale_loss(left, views, disps, smoothness_weight=0.0, scale_weighting="halving")
-    pe = torch.tensor(ex["photometric"])
+    pe = torch.stack([torch.as_tensor(x).detach() for x in ex["photometric"]])
     assert torch.isclose(equal, pe.mean(), atol=1e-5)
     assert torch.isclose(halving, (pe * torch.tensor([1.0, 0.5, 0.25])).sum(), atol=1e-5)
     assert LossConfig().scale_weighting == "equal"
