@@ -183,7 +183,7 @@ def test_sigterm_stops_the_depth_job_and_ends_its_run_killed(shards, tmp_path):
                                 mid_write_s=1.0)
     log = job.output()
     assert proc.returncode == 128 + signal.SIGTERM, log
-    assert "train_depth: stopped by SIGTERM" in log
+    assert "train_depth: error: stopped by SIGTERM" in log
     runs = mlflow_runs(uri)
     assert [r.info.status for r in runs] == ["KILLED"], log
     assert runs[0].info.end_time is not None
