@@ -1,7 +1,7 @@
 """What a job was given as input: stereo shards, a bundled sample name, or a dataset folder.
 
-:func:`detect_dataset` names the kind, :func:`list_shard_input` lists shard files and their
-sample ids (an unreadable file becomes an error row, never a crash), and
+:func:`detect_dataset` names the kind, :func:`list_shard_input` maps sample ids to their
+shard files (an unreadable file becomes an error row, never a crash), and
 :func:`bundled_sample_shards` writes a bundled sample set as shards once and reuses them.
 """
 
@@ -35,19 +35,25 @@ def detect_dataset(input_path: str) -> str:
                      f"with --dataset ({LAYOUT_NAMES})")
 
 
-def list_shard_input(path: Path) -> tuple[list[Path], list[str], list[dict[str, str]]]:
-    """Readable part files, their sample ids, and one error row per unreadable file."""
-    files, ids, errors = [], [], []
-    for f in part_files(path):
+def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[str, str]]]:
+    """Each sample's shard file (sample_id -> path), the sample ids in file order, and one error
+    row per unreadable file."""
+    sources: dict[str, str] = {}
+    ids: list[str] = []
+    errors: list[dict[str, str]] = []
+    files = part_files(path)
+    for f in files:
         try:
-            ids.extend(pq.read_table(f, columns=["sample_id"]).column("sample_id").to_pylist())
-            files.append(f)
+            found = pq.read_table(f, columns=["sample_id"]).column("sample_id").to_pylist()
         except Exception as exc:  # pyarrow raises several types for a corrupt file
             errors.append({"sample_id": str(f), "stage": "read",
                            "message": f"{f}: unreadable Parquet shard: {exc}"})
-    if not files and not errors:
+            continue
+        ids.extend(found)
+        sources.update((sid, str(f)) for sid in found)
+    if not files:
         raise ShardError(f"{path}: no .parquet shard files")
-    return files, ids, errors
+    return sources, ids, errors
 
 
 def bundled_sample_shards(name: str, folder: Path) -> Path:

@@ -148,8 +148,8 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
     list_errors: list[dict[str, str]] = []
     loader = None
     if dataset in ("shards", "sample"):
-        files, ids, list_errors = list_shard_input(in_path)
-        sources: dict[str, Any] = shard_sources(files)
+        sources: dict[str, Any]
+        sources, ids, list_errors = list_shard_input(in_path)
     else:
         from dms_ray.data import layouts
 
@@ -221,14 +221,6 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
 def _spread() -> dict[str, Any]:
     """Remote args of each generating actor: spread over the nodes."""
     return {"scheduling_strategy": "SPREAD"}
-
-
-def shard_sources(files: list[Path]) -> dict[str, str]:
-    """sample_id -> the shard file that holds it."""
-    import pyarrow.parquet as pq
-
-    return {sid: str(f) for f in files
-            for sid in pq.read_table(f, columns=["sample_id"]).column("sample_id").to_pylist()}
 
 
 def account(output: Path, plan: Plan, keys: dict[str, str], before: dict[tuple[str, str], str],
