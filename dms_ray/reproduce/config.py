@@ -82,14 +82,14 @@ class ReproduceConfig:
     gen_scheduler: str = "ddim"
     gen_seed: int = 0
     gen_batch: int = 16
-    backbones: tuple[str, ...] = ("pasmnet", "stereonet", "raft_stereo")
+    backbones: tuple[str, ...] = ("pasmnet", "stereonet", "gwcnet")
     rescale_backbone: str = ""
     depth_config: str = "conf/depth/synthetic_tiny.yaml"
-    train_steps: int = 500
+    train_steps: int = 250
     batch_size: int = 4
     lr: float = 1e-3
     train_seeds: tuple[int, ...] = (0, 1, 2)
-    curve_points: int = 10
+    curve_points: int = 5
     sgm_max_disp: int = 16
     middlebury_scale: float = 0.5
     middlebury_max_disp: int = 64
@@ -122,7 +122,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"mode": "quick", "num_eval": 4, "num_train_scenes": 12, "gen_steps": 4,
               "backbones": ["stereonet"], "train_steps": 15, "train_seeds": [0],
               "curve_points": 3, "middlebury_repeats": 1},
-    # About an hour on an idle 2-core machine (RESULTS.md records the time it took).
+    # About 80 min on an idle 2-core machine (RESULTS.md records the time it took): 87 stage-2
+    # runs at 0.25-0.5 s per step on one thread each. gwcnet is the third backbone because it
+    # costs 0.40 s per step against raft_stereo's 0.67 at these widths; the r-only curves flatten
+    # (within the validation noise) after about 200 steps, hence 250.
     "full": {"mode": "full"},
 }
 
