@@ -96,3 +96,26 @@ def test_duplicates_left_by_an_older_run_are_removed_once(tmp_path):
     assert remove_duplicate_views(tmp_path) == 0
     assert read_table(tmp_path).num_rows == 3
     assert all(pq.read_table(f).num_rows for f in tmp_path.glob("*.parquet"))
+
+
+def test_reduced_precision_or_tiled_vae_views_are_another_recipe(tmp_path):
+    """A resumed run in bf16 (or with a tiled VAE) must not count fp32 views as done, nor mix
+    them in; channels-last and compile only reorder float operations and keep the key."""
+    from dms_ray.generator.plan import params_key, plan_work, view_keys
+
+    base = cfg(input="x", output="y", views="[ll]")
+    keys = view_keys(base, "g")
+    # fp32 whole images: the recipe key of views written before the fast options existed
+    assert keys["ll"] == params_key("g", base.specs["ll"], base.steps, base.scheduler, base.seed)
+    same = [cfg(input="x", output="y", views="[ll]", **{"sampler.channels_last": "true"}),
+            cfg(input="x", output="y", views="[ll]", **{"sampler.compile": "true"})]
+    other = [cfg(input="x", output="y", views="[ll]", **{"sampler.precision": "bf16"}),
+             cfg(input="x", output="y", views="[ll]", **{"sampler.precision": "fp16"}),
+             cfg(input="x", output="y", views="[ll]", **{"sampler.vae_tile": "256"})]
+    assert all(view_keys(c, "g") == keys for c in same)
+    other_keys = [view_keys(c, "g")["ll"] for c in other]
+    assert len(set(other_keys) | {keys["ll"]}) == 4
+    have = {("s0", "ll"): keys["ll"]}
+    with pytest.raises(Exception, match="made with other parameters"):
+        plan_work(["s0"], view_keys(other[0], "g"), have, False, tmp_path)
+    assert plan_work(["s0"], keys, have, False, tmp_path).skipped == ["s0"]

@@ -12,6 +12,7 @@ from dms_ray.depth.losses import (
     SSIM_C1,
     LossInputError,
     min_reprojection_loss,
+    min_reprojection_losses,
     multiscale_loss,
     photometric_error,
     scale_weights,
@@ -19,6 +20,7 @@ from dms_ray.depth.losses import (
     ssim,
     upsample_disparity,
 )
+from dms_ray.depth.photometric_kernels import HAVE_NUMBA
 
 H, W = 12, 32
 
@@ -244,13 +246,19 @@ def _reference_multiscale(left, views, disps, iterates, weights, smoothness_weig
 POSITIONS = (1.0, -1.0, 2.0, 0.5, 1 / 3, -2.5, 3.25)
 
 
+KERNELS = ["torch", pytest.param("numba", marks=pytest.mark.skipif(
+    not HAVE_NUMBA, reason="numba not installed"))]
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("automask", [False, True])
-def test_stacked_loss_equals_per_view_reference_with_gradients(one_thread, automask) -> None:
+def test_stacked_loss_equals_per_view_reference_with_gradients(one_thread, automask,
+                                                               kernel) -> None:
     b, h, w = 2, 10, 24
     left = _texture(20, (b, 3, h, w))
     views = {s: _texture(21 + i, (b, 3, h, w)) for i, s in enumerate(POSITIONS)}
     disp = (6.0 * _texture(30, (b, 1, h, w))).requires_grad_()
-    loss, extras = min_reprojection_loss(left, views, disp, automask=automask)
+    loss, extras = min_reprojection_loss(left, views, disp, automask=automask, kernel=kernel)
     (grad,) = torch.autograd.grad(loss, disp)
     ref, ref_min, ref_argmin, ref_mask = _reference_min_reprojection(left, views, disp, automask)
     (ref_grad,) = torch.autograd.grad(ref, disp)
@@ -261,13 +269,14 @@ def test_stacked_loss_equals_per_view_reference_with_gradients(one_thread, autom
     assert extras["positions"] == list(POSITIONS)
     # disparities pushing samples out of frame on both sides, for every view
     far = (40.0 * _texture(31, (b, 1, h, w))).requires_grad_()
-    got, ex = min_reprojection_loss(left, views, far, automask=automask)
+    got, ex = min_reprojection_loss(left, views, far, automask=automask, kernel=kernel)
     want, _, want_argmin, _ = _reference_min_reprojection(left, views, far, automask)
     assert abs(got.item() - want.item()) < 1e-6 and torch.equal(ex["argmin"], want_argmin)
 
 
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("automask", [False, True])
-def test_stacked_multiscale_and_iterates_equal_reference(one_thread, automask) -> None:
+def test_stacked_multiscale_and_iterates_equal_reference(one_thread, automask, kernel) -> None:
     b, h, w = 1, 16, 32
     left = _texture(40, (b, 3, h, w))
     views = {s: _texture(41 + i, (b, 3, h, w)) for i, s in enumerate(POSITIONS[:4])}
@@ -277,7 +286,7 @@ def test_stacked_multiscale_and_iterates_equal_reference(one_thread, automask) -
     pairs = [(d, 0.9 ** (3 - i)) for i, d in enumerate(iters)]
     weights = [0.25] * 4
     loss, extras = multiscale_loss(left, views, scales, weights=weights, automask=automask,
-                                   iterates=pairs)
+                                   iterates=pairs, kernel=kernel)
     ref = _reference_multiscale(left, views, scales, pairs, weights, 1e-3, automask)
     assert abs(loss.item() - ref.item()) < 1e-6
     grads = torch.autograd.grad(loss, scales + iters)
@@ -299,3 +308,40 @@ def test_stacked_loss_chunks_disparity_maps(monkeypatch) -> None:
     torch.testing.assert_close(whole, chunked, atol=1e-7, rtol=0)
     singles = torch.stack([min_reprojection_loss(left, views, d)[0] for d in disps])
     torch.testing.assert_close(whole, singles, atol=1e-7, rtol=0)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+def test_compiled_kernel_split_over_threads_equals_one_thread() -> None:
+    """The numba kernels split the images over torch's threads: any split gives the same
+    values and gradients as one thread (each image is computed by one thread alone)."""
+    left = _texture(80, (2, 3, 12, 40))
+    views = {s: _texture(81 + i, (2, 3, 12, 40)) for i, s in enumerate(POSITIONS[:3])}
+    disps = [(5.0 * _texture(90 + i, (2, 1, 12, 40))).requires_grad_() for i in range(3)]
+    results = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2, 3):
+            torch.set_num_threads(threads)
+            losses, _ = min_reprojection_losses(left, views, disps, kernel="numba")
+            results.append((losses.detach(), torch.autograd.grad(losses.sum(), disps)))
+    finally:
+        torch.set_num_threads(before)
+    for losses, grads in results[1:]:
+        assert torch.equal(losses, results[0][0])
+        assert all(torch.equal(g, r) for g, r in zip(grads, results[0][1], strict=True))
+
+
+def test_loss_kernel_choice_is_checked() -> None:
+    left = _texture(100)
+    views = {1.0: _texture(101)}
+    disp = 3.0 * _texture(102, (1, 1, H, W))
+    with pytest.raises(LossInputError, match="choose one of"):
+        min_reprojection_loss(left, views, disp, kernel="fast")
+    with pytest.raises(LossInputError, match="float32 images on a CPU"):
+        min_reprojection_loss(left.double(), {1.0: views[1.0].double()}, disp.double(),
+                              kernel="numba")
+    # float64 falls back to the torch code under "auto" and equals it
+    auto, _ = min_reprojection_loss(left.double(), {1.0: views[1.0].double()}, disp.double())
+    ref, _ = min_reprojection_loss(left.double(), {1.0: views[1.0].double()}, disp.double(),
+                                   kernel="torch")
+    assert auto.item() == ref.item()

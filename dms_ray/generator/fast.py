@@ -70,6 +70,16 @@ class SamplerOptions:
             parts.append(f"tiled VAE {self.vae_tile}/{self.vae_tile_overlap}")
         return " + ".join(parts)
 
+    def pixel_key(self) -> str:
+        """The options that change a view's pixels beyond float rounding (reduced precision,
+        tiled VAE), for :func:`dms_ray.generator.plan.params_key`; "" for fp32 whole images,
+        so the keys of views written before these options existed stay valid. Channels-last
+        and ``torch.compile`` only reorder float operations and are left out."""
+        parts = [] if self.precision == "fp32" else [self.precision]
+        if self.vae_tile:
+            parts.append(f"vae_tile={self.vae_tile}/{self.vae_tile_overlap}")
+        return ",".join(parts)
+
 
 def torch_dtype(precision: str) -> torch.dtype:
     """``"fp32"`` / ``"bf16"`` / ``"fp16"`` -> the torch dtype."""

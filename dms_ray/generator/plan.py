@@ -77,16 +77,23 @@ class GenerateConfig:
         return {v.name: v for v in parse_views(self.views)}
 
 
-def params_key(generator_id: str, spec: ViewSpec, steps: int, scheduler: str, seed: int) -> str:
-    """Identity of one generated view's recipe: same key = same pixels (up to float rounding)."""
-    text = json.dumps([generator_id, spec.source, spec.prompt, round(spec.rescale, 9), steps,
-                       scheduler, seed])
+def params_key(generator_id: str, spec: ViewSpec, steps: int, scheduler: str, seed: int,
+               sampler: str = "") -> str:
+    """Identity of one generated view's recipe: same key = same pixels (up to float rounding).
+
+    ``sampler``: ``SamplerOptions.pixel_key()`` (reduced precision, tiled VAE), so a resumed
+    run never mixes bf16 and fp32 views of one recipe; "" (fp32, whole images) adds nothing."""
+    recipe = [generator_id, spec.source, spec.prompt, round(spec.rescale, 9), steps, scheduler,
+              seed]
+    text = json.dumps(recipe + ([sampler] if sampler else []))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def view_keys(cfg: GenerateConfig, gen_id: str) -> dict[str, str]:
     """View name -> :func:`params_key` for every requested view."""
-    return {n: params_key(gen_id, s, cfg.steps, cfg.scheduler, cfg.seed) for n, s in cfg.specs.items()}
+    sampler = cfg.sampler.pixel_key()
+    return {n: params_key(gen_id, s, cfg.steps, cfg.scheduler, cfg.seed, sampler)
+            for n, s in cfg.specs.items()}
 
 
 def generator_id(name: str) -> str:

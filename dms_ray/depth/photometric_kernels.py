@@ -1,0 +1,208 @@
+"""Compiled (numba) CPU kernels of the warped photometric error and its gradient.
+
+:func:`dms_ray.depth.losses.min_reprojection_losses` scores every view warped by every disparity
+map against the left image with Monodepth2's photometric error (Godard et al., ICCV 2019:
+``alpha · (1 - SSIM) / 2 + (1 - alpha) · L1``, 3×3 SSIM after reflection padding). In torch that
+is some thirty whole-tensor passes forward and as many backward, each reading and writing
+``[N, V, B, C, H+2, W+2]`` floats: on a CPU the loss of a 4-view step cost about as much as the
+network. These kernels do the same arithmetic image by image, pixel by pixel, in one pass each
+way, sampling the views straight from their rows (no warped copies in memory) and recomputing
+the forward terms in the backward pass instead of saving them.
+
+The arithmetic is the torch code's (``warped_error.pe_forward`` and ``WarpedPhotometricError``,
+which stay as the reference and the GPU path), in float32 like it (float32 inputs only); results
+agree with it to float32 rounding. numba compiles on first use (``cache=True`` keeps the machine
+code on disk). Each image is computed by one thread, so any split over threads gives the same
+bits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:  # numba is a dependency; the torch code stays as the fallback (and the GPU path)
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only without numba
+    numba = None
+    HAVE_NUMBA = False
+
+from dms_ray.depth.warped_error import SSIM_C1, SSIM_C2
+
+
+def _jit(fn):
+    """numba.njit with the disk cache, serial and without the GIL (callers split the images
+    over threads: numba's own ``parallel=True`` hoists the per-image buffers out of the loop)."""
+    if not HAVE_NUMBA:
+        return fn
+    return numba.njit(cache=True, nogil=True, fastmath={"nnan", "ninf", "nsz"})(fn)
+
+
+@_jit
+def _sample(src, xs, out, dv):  # pragma: no cover - compiled
+    """Linear interpolation of ``src`` ``[C, H+2, W]`` (rows reflect-padded) at the clamped
+    coordinates ``xs`` ``[H+2, W+2]`` → ``out`` and ``dv = v1 - v0`` ``[C, H+2, W+2]``
+    (``geometry.warp_by_disparity``'s interpolation; ``d out / d xs = dv``)."""
+    c_n, hp, w = src.shape
+    wp = xs.shape[1]
+    for i in range(hp):
+        for j in range(wp):
+            x = xs[i, j]
+            i0 = int(np.floor(x))
+            f = x - np.float32(i0)
+            i1 = min(i0 + 1, w - 1)
+            for c in range(c_n):
+                a = src[c, i, i0]
+                d = src[c, i, i1] - a
+                out[c, i, j] = a + f * d
+                dv[c, i, j] = d
+
+
+@_jit
+def _box3(t, out):  # pragma: no cover - compiled
+    """3×3 mean of ``t`` ``[h+2, w+2]`` → ``out`` ``[h, w]`` (row sums, then column sums)."""
+    h, w = out.shape
+    r = np.empty((h + 2, w), dtype=np.float32)
+    for i in range(h + 2):
+        for j in range(w):
+            r[i, j] = t[i, j] + t[i, j + 1] + t[i, j + 2]
+    ninth = np.float32(1.0 / 9.0)
+    for i in range(h):
+        for j in range(w):
+            out[i, j] = (r[i, j] + r[i + 1, j] + r[i + 2, j]) * ninth
+
+
+@_jit
+def _ssim_planes(xp, yp, mu_y, sig_y_c2, mu_x, a1, a2, b1, b2, s):  # pragma: no cover
+    """SSIM's terms of one channel: ``xp`` / ``yp`` ``[H+2, W+2]``, ``mu_y`` / ``sig_y_c2`` and
+    every output ``[H, W]`` (the names of ``warped_error.pe_forward``)."""
+    h, w = mu_y.shape
+    one = np.float32
+    exx = np.empty((h, w), dtype=np.float32)
+    exy = np.empty((h, w), dtype=np.float32)
+    _box3(xp, mu_x)
+    _box3(xp * xp, exx)
+    _box3(xp * yp, exy)
+    c1, c2 = one(SSIM_C1), one(SSIM_C2)
+    for i in range(h):
+        for j in range(w):
+            mx, my = mu_x[i, j], mu_y[i, j]
+            mx2 = mx * mx
+            a1[i, j] = one(2.0) * mx * my + c1
+            a2[i, j] = one(2.0) * (exy[i, j] - mx * my) + c2
+            b1[i, j] = mx2 + my * my + c1
+            b2[i, j] = exx[i, j] - mx2 + sig_y_c2[i, j]
+            s[i, j] = a1[i, j] * a2[i, j] / (b1[i, j] * b2[i, j])
+
+
+@_jit
+def pe_forward(views_rp, xs_p, yp, mu_y, sig_y_c2, alpha, num_views, batch, out, k0, k1
+               ):  # pragma: no cover - compiled
+    """Photometric error of every view warped by every map, images ``k0 .. k1 - 1``.
+
+    views_rp ``[V·B, C, H+2, W]`` (rows reflect-padded), xs_p ``[K, H+2, W+2]`` clamped sample
+    coordinates with ``K = N·V·B`` in (map, view, batch) order, yp ``[B, C, H+2, W+2]`` the
+    padded target, mu_y / sig_y_c2 ``[B, C, H, W]`` its 3×3 mean and variance + C2; writes
+    ``out`` ``[K, H, W]``."""
+    _, hp, wp = xs_p.shape
+    c_n = views_rp.shape[1]
+    h, w = hp - 2, wp - 2
+    dt = np.float32
+    one = np.float32
+    w_ssim, w_l1 = one(alpha / (2.0 * c_n)), one((1.0 - alpha) / c_n)
+    xp = np.empty((c_n, hp, wp), dtype=dt)
+    dv = np.empty((c_n, hp, wp), dtype=dt)
+    planes = np.empty((6, h, w), dtype=dt)
+    for k in range(k0, k1):
+        b = k % batch
+        _sample(views_rp[(k // batch) % num_views * batch + b], xs_p[k], xp, dv)
+        acc = out[k]
+        acc[:] = 0
+        for c in range(c_n):
+            _ssim_planes(xp[c], yp[b, c], mu_y[b, c], sig_y_c2[b, c], planes[0], planes[1],
+                         planes[2], planes[3], planes[4], planes[5])
+            s = planes[5]
+            for i in range(h):
+                for j in range(w):
+                    sc = min(one(1.0), max(one(-1.0), s[i, j]))
+                    acc[i, j] += w_ssim * (one(1.0) - sc) + w_l1 * abs(
+                        xp[c, i + 1, j + 1] - yp[b, c, i + 1, j + 1])
+
+
+@_jit
+def pe_backward(views_rp, xs_p, yp, mu_y, sig_y_c2, alpha, num_views, batch, grad, out, k0, k1
+                ):  # pragma: no cover - compiled
+    """Gradient of ``sum(grad · pe_forward(...))`` with respect to ``xs_p``, images
+    ``k0 .. k1 - 1``: writes ``out`` ``[K, H+2, W+2]``."""
+    _, hp, wp = xs_p.shape
+    c_n = views_rp.shape[1]
+    h, w = hp - 2, wp - 2
+    dt = np.float32
+    one = np.float32
+    g_ssim, w_l1 = one(-alpha / (2.0 * c_n)), one((1.0 - alpha) / c_n)
+    xp = np.empty((c_n, hp, wp), dtype=dt)
+    dv = np.empty((c_n, hp, wp), dtype=dt)
+    planes = np.empty((6, h, w), dtype=dt)
+    # d loss / d (mu_x, E[x²], E[xy]) per output pixel, zero-padded by 2: the adjoint of the
+    # 3×3 mean is a 3×3 mean over these
+    g3 = np.zeros((3, h + 4, w + 4), dtype=dt)
+    t3 = np.empty((3, hp, wp), dtype=dt)
+    for k in range(k0, k1):
+        b = k % batch
+        _sample(views_rp[(k // batch) % num_views * batch + b], xs_p[k], xp, dv)
+        g = grad[k]
+        acc = out[k]
+        acc[:] = 0
+        for c in range(c_n):
+            _ssim_planes(xp[c], yp[b, c], mu_y[b, c], sig_y_c2[b, c], planes[0], planes[1],
+                         planes[2], planes[3], planes[4], planes[5])
+            mu_x, a1, a2, b1, b2, s = (planes[0], planes[1], planes[2], planes[3], planes[4],
+                                       planes[5])
+            myc = mu_y[b, c]
+            for i in range(h):
+                for j in range(w):
+                    # the clamp passes the gradient inside [-1, 1], bounds included
+                    inside = (s[i, j] >= one(-1.0)) and (s[i, j] <= one(1.0))
+                    g_s = g[i, j] * g_ssim if inside else one(0.0)
+                    inv = g_s / (b1[i, j] * b2[i, j])
+                    g3[0, i + 2, j + 2] = one(2.0) * (myc[i, j] * (a2[i, j] - a1[i, j])
+                                                      - mu_x[i, j] * s[i, j]
+                                                      * (b2[i, j] - b1[i, j])) * inv
+                    g3[1, i + 2, j + 2] = -(s[i, j] / b2[i, j]) * g_s
+                    g3[2, i + 2, j + 2] = one(2.0) * a1[i, j] * inv
+            for m in range(3):
+                _box3(g3[m], t3[m])
+            xc, yc, dvc = xp[c], yp[b, c], dv[c]
+            for i in range(hp):
+                for j in range(wp):
+                    gx = t3[0, i, j] + one(2.0) * xc[i, j] * t3[1, i, j] + yc[i, j] * t3[2, i, j]
+                    acc[i, j] += gx * dvc[i, j]
+            for i in range(h):  # L1 at the centre pixels; torch.sign(0) = 0
+                for j in range(w):
+                    diff = xc[i + 1, j + 1] - yc[i + 1, j + 1]
+                    if diff != 0:
+                        sg = w_l1 * g[i, j] if diff > 0 else -w_l1 * g[i, j]
+                        acc[i + 1, j + 1] += sg * dvc[i + 1, j + 1]
+
+
+def _split(k: int, threads: int) -> list[tuple[int, int]]:
+    n = max(1, min(threads, k))
+    bounds = [k * t // n for t in range(n + 1)]
+    return [(bounds[t], bounds[t + 1]) for t in range(n)]
+
+
+def run_split(kernel, args: tuple, k: int, threads: int) -> None:
+    """``kernel(*args, k0, k1)`` over ``0 .. k`` in ``threads`` contiguous parts, in parallel
+    (the kernels release the GIL)."""
+    parts = _split(k, threads)
+    if len(parts) == 1:
+        kernel(*args, 0, k)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(parts)) as pool:
+        for fut in [pool.submit(kernel, *args, k0, k1) for k0, k1 in parts]:
+            fut.result()
+
+
