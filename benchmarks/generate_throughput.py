@@ -150,7 +150,8 @@ def main() -> None:
         "", *table, "",
         f"Where the job's time went (the median run, {n_actors} actor(s) of "
         f"{actor_cpus}):", "", *rows, "",
-        "Sampling holds the actor's lock; PNG encoding and writes of one unit overlap the next "
+        "Sampling runs on the actor's one sampler thread; PNG encoding and writes of one unit "
+        "overlap the next "
         "unit's sampling, and the decode tasks run beside the actor, so the overlapped rows are "
         "CPU seconds, not wall time. 1-minute load average of this machine around the sides "
         f"(before, between, after): {', '.join(f'{x:.1f}' for x in loads)} on "

@@ -293,3 +293,28 @@ def test_missing_model_is_a_clear_error_before_any_work(tmp_path, capsys):
                            "--no-tracking"])
     assert code == 2
     assert "nope" in capsys.readouterr().err and not (tmp_path / "work").exists()
+
+
+def test_training_curves_come_from_the_r_only_runs_alone(tmp_path) -> None:
+    """Every run ends with one validation; only the r-only runs record a curve along training,
+    and only they are drawn and judged for convergence."""
+    from dms_ray.reproduce.ablation import baseline_curves
+    from dms_ray.reproduce.plots import plot_curves
+    from dms_ray.reproduce.tables import convergence_claims
+
+    def run(row: str, seed: int, epes: list[float]) -> dict:
+        return {"row": row, "seed": seed, "key": f"{row}-seed{seed}",
+                "curve": [{"step": 50.0 * (i + 1), "epe_all": e} for i, e in enumerate(epes)]}
+
+    results = {r["key"]: r for r in [
+        run("gwcnet-none-r", 1, [2.1, 2.0, 2.02, 2.0]), run("gwcnet-none-r", 0, [2.1, 2.0, 2.0, 2.0]),
+        run("gwcnet-oracle-r_c", 0, [9.0]), run("gwcnet-generated-r_ll_rr", 1, [9.0]),
+        run("stereonet-none-r", 0, [4.0, 3.0, 2.0, 1.0])]}
+    curves = baseline_curves(results)
+    assert sorted(curves) == ["gwcnet", "stereonet"]
+    assert [r["seed"] for r in curves["gwcnet"]] == [0, 1]
+    assert all(r["row"].endswith("-none-r") for runs in curves.values() for r in runs)
+    claims = convergence_claims(results, ["gwcnet", "stereonet"])
+    assert "gwcnet converged" in claims[0] and ": yes" in claims[0] and "2 seed(s)" in claims[0]
+    assert "stereonet converged" in claims[1] and ": no" in claims[1]
+    assert plot_curves(results, tmp_path / "curves.png").stat().st_size > 0

@@ -9,9 +9,9 @@ directly:
 2. :class:`ViewWriter` (one per actor): loads the generator once, runs the DMS sampler on each
    unit, writes one Parquet part per unit (plus an optional PNG tree and contact sheets) and
    returns one status row per sample. A write that fails (disk full, …) becomes error rows for
-   that unit; the other units go on. Sampling holds a lock and the PNG encoding and writes do
-   not, so an actor given two units at once (``max_concurrent_calls``) encodes and writes one
-   while it samples the next.
+   that unit; the other units go on. Sampling runs on one sampler thread, one unit at a time,
+   and the PNG encoding and writes do not, so an actor given two units at once
+   (``max_concurrent_calls``) encodes and writes one while it samples the next.
 
 Both record where a unit's time went (``outputs.TIMING_FIELDS``: seconds, each status row
 carrying its share of its unit's), so the job can say how much was decoding, sampling, PNG encoding, Parquet
@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import os
 import socket
-import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,6 @@ from dms_ray.data.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw, v
 from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample
 from dms_ray.generator.outputs import TIMING_FIELDS, write_part
 from dms_ray.generator.plan import GenerateConfig, generator_id, view_keys
-from dms_ray.generator.sampler import StereoInput
 
 SHARD_COLUMNS = ["sample_id", "left", "right", "height", "width", "disp_left"]
 
@@ -153,8 +152,9 @@ class ViewWriter:
 
     ``threads`` > 0 sets torch's CPU threads first (the actor's CPUs: Ray's default of
     ``OMP_NUM_THREADS`` is their floor). Calls may run concurrently (one thread each): sampling
-    is serialised by a lock, so a second call's sampling overlaps the first one's PNG encoding
-    and writes, never another sampling (which would only split the cores or the GPU)."""
+    is handed to one sampler thread, so a second call's sampling overlaps the first one's PNG
+    encoding and writes, never another sampling (which would only split the cores or the
+    GPU); ``wait_s`` is the time a unit waited for that thread."""
 
     def __init__(self, cfg: GenerateConfig, picture_ids: frozenset[str], device: str | None = None,
                  gen_id: str | None = None, threads: int = 0) -> None:
@@ -180,7 +180,10 @@ class ViewWriter:
         self.keys = view_keys(cfg, self.gen_id)
         self.picture_ids = picture_ids
         self.worker = worker_name()
-        self._sampling = threading.Lock()
+        # Every sampling runs on this one thread: OpenMP keeps one thread team per calling
+        # thread, so sampling from whichever thread Ray hands a call to would keep two teams,
+        # the idle one spinning on the cores the busy one needs (measured: 21 % slower sampling).
+        self._sampler = ThreadPoolExecutor(1, thread_name_prefix="dms-sampler")
         self.load_s = time.perf_counter() - t0
         self.ready_at = time.time()
 
@@ -214,6 +217,8 @@ class ViewWriter:
             groups.setdefault(tuple(names), []).append(sample)
         results: dict[str, dict[str, np.ndarray]] = {}
         failed: dict[str, str] = {}
+        from dms_ray.generator.sampler import StereoInput  # torch: in the actor only
+
         for names, samples in groups.items():
             try:
                 out = self.generator.generate_batch(
@@ -227,16 +232,18 @@ class ViewWriter:
                     failed[s.sample_id] = f"{type(exc).__name__}: {exc}"
         return results, failed
 
+    def _timed_sample(self, items: list[tuple[StereoSample, list[str]]]
+                      ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, str], float]:
+        started = time.perf_counter()  # when the sampler thread took the unit
+        return (*self._sample(items), started)
+
     def _generate(self, items: list[tuple[StereoSample, list[str]]], clock: _Clock
                   ) -> list[dict[str, Any]]:
         cfg = self.cfg
-        with clock("wait_s"):
-            self._sampling.acquire()
-        try:
-            with clock("sample_s"):
-                results, failed = self._sample(items)
-        finally:
-            self._sampling.release()
+        queued = time.perf_counter()
+        results, failed, started = self._sampler.submit(self._timed_sample, items).result()
+        clock.seconds["wait_s"] += started - queued
+        clock.seconds["sample_s"] += time.perf_counter() - started
         # from here on the next unit may sample: encoding and writing overlap it
         rows: list[dict[str, Any]] = []
         done: list[tuple[StereoSample, list[str]]] = []

@@ -60,6 +60,18 @@ def training_jobs(cfg: ReproduceConfig) -> list[TrainJob]:
     return jobs
 
 
+def baseline_curves(results: dict[str, dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The r-only runs that recorded a training curve, by backbone, in seed order (the other
+    runs carry only their final validation)."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in sorted(results.values(), key=lambda r: (r.get("row", ""), r.get("seed", 0))):
+        row = r.get("row", "")
+        backbone = row.split("-")[0]
+        if r.get("curve") and row == job_for(backbone, "oracle", ("r",)).row:
+            out.setdefault(backbone, []).append(r)
+    return out
+
+
 def depth_overrides(cfg: ReproduceConfig, job: TrainJob, work: Path) -> list[str]:
     views_src = "oracle" if job.source != "generated" else str(work / "views")
     return [f"data.path={work / 'shards'}", f"data.views={views_src}",

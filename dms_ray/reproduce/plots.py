@@ -129,13 +129,14 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
     seed): does the baseline converge within the run?"""
     plt = _pyplot()
 
-    runs = [r for r in results.values() if r.get("curve")]
-    backbones = sorted({r["row"].split("-")[0] for r in runs}) or ["(none)"]
+    from dms_ray.reproduce.ablation import baseline_curves
+
+    by_backbone = baseline_curves(results)
+    backbones = sorted(by_backbone) or ["(none)"]
     fig, axes = plt.subplots(1, len(backbones), figsize=(3.6 * len(backbones), 3.0),
                              squeeze=False)
     for ax, bb in zip(axes[0], backbones):
-        for r in sorted((r for r in runs if r["row"].split("-")[0] == bb),
-                        key=lambda r: r["seed"]):
+        for r in by_backbone.get(bb, []):
             ax.plot([c["step"] for c in r["curve"]], [c["epe_all"] for c in r["curve"]],
                     marker="o", ms=3, label=f"seed {r['seed']}")
         ax.set_title(f"{bb}, r only", fontsize=9)

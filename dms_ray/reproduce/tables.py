@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from dms_ray.reproduce import paper
-from dms_ray.reproduce.ablation import job_for
+from dms_ray.reproduce.ablation import baseline_curves, job_for
 from dms_ray.reproduce.config import METRICS, SGM_RULES
 from dms_ray.reproduce.stats import Summary, difference, lower_verdict, summarize
 
@@ -256,9 +256,9 @@ def converged(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | No
 
 def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str]) -> list[str]:
     lines = []
+    curves = baseline_curves(results)
     for bb in backbones:
-        runs = [r for r in results.values() if r.get("row") == job_for(bb, "oracle", ("r",)).row
-                and r.get("curve")]
+        runs = curves.get(bb, [])
         if not runs:
             continue
         flags = [converged(r["curve"]) for r in runs]
