@@ -5,9 +5,10 @@ map against the left image with Monodepth2's photometric error (Godard et al., I
 ``alpha · (1 - SSIM) / 2 + (1 - alpha) · L1``, 3×3 SSIM after reflection padding). In torch that
 is some thirty whole-tensor passes forward and as many backward, each reading and writing
 ``[N, V, B, C, H+2, W+2]`` floats: on a CPU the loss of a 4-view step cost about as much as the
-network. These kernels do the same arithmetic image by image, pixel by pixel, in one pass each
-way, sampling the views straight from their rows (no warped copies in memory) and recomputing
-the forward terms in the backward pass instead of saving them.
+network (tiny stereonet at 64×128: 13.7 s of a 26.7 s profile). These kernels do the same
+arithmetic image by image, pixel by pixel, in one pass each way, sampling the views straight
+from their rows (no warped copies in memory) and recomputing the forward terms in the backward
+pass instead of saving them.
 
 The arithmetic is the torch code's (``warped_error.pe_forward`` and ``WarpedPhotometricError``,
 which stay as the reference and the GPU path), in float32 like it (float32 inputs only); results
@@ -32,8 +33,9 @@ from dms_ray.depth.warped_error import SSIM_C1, SSIM_C2
 
 
 def _jit(fn):
-    """numba.njit with the disk cache, serial and without the GIL (callers split the images
-    over threads: numba's own ``parallel=True`` hoists the per-image buffers out of the loop)."""
+    """numba.njit with the disk cache, serial and without the GIL: :func:`run_split` gives each
+    thread a contiguous range of images (a ``parallel=True`` / ``prange`` version of these loops
+    aborted with a double free here, cause not found)."""
     if not HAVE_NUMBA:
         return fn
     return numba.njit(cache=True, nogil=True, fastmath={"nnan", "ninf", "nsz"})(fn)
