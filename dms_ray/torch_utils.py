@@ -22,3 +22,18 @@ def load_weights_file(path: Path) -> object:
 def unwrap(model: nn.Module) -> nn.Module:
     """The module inside a DistributedDataParallel (or any ``.module`` wrapper), else ``model``."""
     return model.module if hasattr(model, "module") else model
+
+
+#: ``kernel=`` choices of the code that has compiled (numba) CPU kernels beside a torch path.
+KERNEL_CHOICES = ("auto", "numba", "torch")
+
+
+def runs_numba(kernel: str, usable: bool, where: str, needs: str,
+               error: type[Exception] = ValueError) -> bool:
+    """Whether to run the numba kernels: ``"numba"`` (``usable`` must hold, else ``error``
+    saying ``where`` needs ``needs``), ``"auto"`` (when ``usable``) or ``"torch"`` (never)."""
+    if kernel not in KERNEL_CHOICES:
+        raise error(f"{where}: kernel {kernel!r}: choose one of {', '.join(KERNEL_CHOICES)}")
+    if kernel == "numba" and not usable:
+        raise error(f"{where}: kernel='numba' needs {needs}")
+    return usable and kernel != "torch"

@@ -61,6 +61,7 @@ from dms_ray.depth.sgm_cost import (
     visibility_from_disparity,
     visible_mean_cost,
 )
+from dms_ray.torch_utils import runs_numba
 
 # Default penalties, chosen on the half-resolution Middlebury Motorcycle pair (benchmarks/):
 # census P1/P2 from 6/64 to 10/128 change EPE by < 0.05 px; AD (cap 30) is ~0.25 px worse.
@@ -400,18 +401,12 @@ def sgm(
     return disp.cpu().numpy().astype(np.float32)
 
 
-KERNELS = ("auto", "numba", "torch")
-
-
 def _use_kernels(kernel: str, device: torch.device) -> bool:
     """Whether ``sgm`` runs the numba kernels (``kernel`` as :func:`sgm` documents)."""
     from dms_ray.depth.sgm_kernels import HAVE_NUMBA
 
-    if kernel not in KERNELS:
-        raise SGMInputError(f"sgm: kernel must be one of {KERNELS}, got {kernel!r}")
-    if kernel == "numba" and (not HAVE_NUMBA or device.type != "cpu"):
-        raise SGMInputError("sgm: kernel='numba' needs numba and a CPU device")
-    return kernel != "torch" and HAVE_NUMBA and device.type == "cpu"
+    return runs_numba(kernel, HAVE_NUMBA and device.type == "cpu", "sgm",
+                      "numba and a CPU device", SGMInputError)
 
 
 def fill_holes_rowwise(disp: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:

@@ -21,6 +21,8 @@ from collections.abc import Mapping
 import torch
 import torch.nn.functional as F
 
+from dms_ray.torch_utils import runs_numba
+
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
@@ -39,9 +41,6 @@ def check_image(x: torch.Tensor, name: str, where: str) -> None:
 def at_least_fp32(t: torch.Tensor) -> torch.Tensor:
     """fp16/bf16 → float32: SSIM's E[x²] − μ² cancels badly in half precision (AMP)."""
     return t.float() if t.dtype in (torch.float16, torch.bfloat16) else t
-
-
-LOSS_KERNELS = ("auto", "numba", "torch")
 
 
 def stack_views(left: torch.Tensor, views: Mapping[float, torch.Tensor], where: str
@@ -218,9 +217,6 @@ def use_compiled(kernel: str, image: torch.Tensor) -> bool:
     float32 images on a CPU with numba installed."""
     from dms_ray.depth.photometric_kernels import HAVE_NUMBA
 
-    if kernel not in LOSS_KERNELS:
-        raise LossInputError(f"loss kernel {kernel!r}: choose one of {', '.join(LOSS_KERNELS)}")
     usable = HAVE_NUMBA and image.device.type == "cpu" and image.dtype == torch.float32
-    if kernel == "numba" and not usable:
-        raise LossInputError("loss kernel 'numba' needs numba and float32 images on a CPU")
-    return usable and kernel != "torch"
+    return runs_numba(kernel, usable, "loss", "numba and float32 images on a CPU",
+                      LossInputError)

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from dms_ray.data.shards import StereoSample, atomic_write_bytes
+from dms_ray.reproduce.ablation import baseline_curves
 from dms_ray.reproduce.config import EVAL_VIEWS
 from dms_ray.reproduce.scenes import EvalScene
 
@@ -128,8 +129,6 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
     """Validation EPE against step of every r-only run (one panel per backbone, one line per
     seed): does the baseline converge within the run?"""
     plt = _pyplot()
-
-    from dms_ray.reproduce.ablation import baseline_curves
 
     by_backbone = baseline_curves(results)
     backbones = sorted(by_backbone) or ["(none)"]
