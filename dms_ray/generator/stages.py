@@ -181,8 +181,10 @@ class ViewWriter:
         self.picture_ids = picture_ids
         self.worker = worker_name()
         # Every sampling runs on this one thread: OpenMP keeps one thread team per calling
-        # thread, so sampling from whichever thread Ray hands a call to would keep two teams,
-        # the idle one spinning on the cores the busy one needs (measured: 21 % slower sampling).
+        # thread, so sampling from whichever thread Ray hands a call to may keep two teams, the
+        # idle one spinning on the cores the busy one needs. (Hypothesis: the job's sampling
+        # was 21 % slower than the bare loop before this change and the lazy imports, 9 %
+        # after; a direct check of this cause alone was lost in the machine's noise.)
         self._sampler = ThreadPoolExecutor(1, thread_name_prefix="dms-sampler")
         self.load_s = time.perf_counter() - t0
         self.ready_at = time.time()
