@@ -8,7 +8,9 @@ is some thirty whole-tensor passes forward and as many backward, each reading an
 network (tiny stereonet at 64×128: 13.7 s of a 26.7 s profile). These kernels do the same
 arithmetic image by image, pixel by pixel, in one pass each way, sampling the views straight
 from their rows (no warped copies in memory) and recomputing the forward terms in the backward
-pass instead of saving them.
+pass instead of saving them. The 3×3 means are separable sums fused with the SSIM arithmetic:
+one horizontal pass writes the sums of x, x² and x·y, and the vertical sums are taken where
+each output pixel is computed, so no per-channel temporaries are allocated.
 
 The arithmetic is the torch code's (``warped_error.pe_forward`` and ``WarpedPhotometricError``,
 which stay as the reference and the GPU path), in float32 like it (float32 inputs only); results
@@ -38,7 +40,8 @@ def _jit(fn):
     aborted with a double free here, cause not found)."""
     if not HAVE_NUMBA:
         return fn
-    return numba.njit(cache=True, nogil=True, fastmath={"nnan", "ninf", "nsz"})(fn)
+    return numba.njit(cache=True, nogil=True, error_model="numpy",
+                      fastmath={"nnan", "ninf", "nsz"})(fn)
 
 
 @_jit
@@ -51,7 +54,7 @@ def _sample(src, xs, out, dv):  # pragma: no cover - compiled
     for i in range(hp):
         for j in range(wp):
             x = xs[i, j]
-            i0 = int(np.floor(x))
+            i0 = int(x)  # = floor: the coordinates are clamped to [0, W-1]
             f = x - np.float32(i0)
             i1 = min(i0 + 1, w - 1)
             for c in range(c_n):
@@ -62,40 +65,34 @@ def _sample(src, xs, out, dv):  # pragma: no cover - compiled
 
 
 @_jit
-def _box3(t, out):  # pragma: no cover - compiled
-    """3×3 mean of ``t`` ``[h+2, w+2]`` → ``out`` ``[h, w]`` (row sums, then column sums)."""
-    h, w = out.shape
-    r = np.empty((h + 2, w), dtype=np.float32)
-    for i in range(h + 2):
+def _row_sums(xc, yc, r):  # pragma: no cover - compiled
+    """Horizontal 3-sums of ``x``, ``x²`` and ``x·y`` in one pass: ``xc`` / ``yc`` ``[H+2, W+2]``
+    → ``r`` ``[3, H+2, W]`` (the first half of a separable 3×3 mean, without the product
+    planes as temporaries)."""
+    hp, w = r.shape[1], r.shape[2]
+    for i in range(hp):
         for j in range(w):
-            r[i, j] = t[i, j] + t[i, j + 1] + t[i, j + 2]
-    ninth = np.float32(1.0 / 9.0)
-    for i in range(h):
-        for j in range(w):
-            out[i, j] = (r[i, j] + r[i + 1, j] + r[i + 2, j]) * ninth
+            a, b, c = xc[i, j], xc[i, j + 1], xc[i, j + 2]
+            r[0, i, j] = a + b + c
+            r[1, i, j] = a * a + b * b + c * c
+            r[2, i, j] = a * yc[i, j] + b * yc[i, j + 1] + c * yc[i, j + 2]
 
 
 @_jit
-def _ssim_planes(xp, yp, mu_y, sig_y_c2, mu_x, a1, a2, b1, b2, s):  # pragma: no cover
-    """SSIM's terms of one channel: ``xp`` / ``yp`` ``[H+2, W+2]``, ``mu_y`` / ``sig_y_c2`` and
-    every output ``[H, W]`` (the names of ``warped_error.pe_forward``)."""
-    h, w = mu_y.shape
+def _ssim_terms(r, i, j, my, sig_y_c2):  # pragma: no cover - compiled
+    """SSIM's terms at output pixel (i, j) from :func:`_row_sums`' planes: mu_x, a1, a2, b1,
+    b2, s (the names of ``warped_error.pe_forward``)."""
     one = np.float32
-    exx = np.empty((h, w), dtype=np.float32)
-    exy = np.empty((h, w), dtype=np.float32)
-    _box3(xp, mu_x)
-    _box3(xp * xp, exx)
-    _box3(xp * yp, exy)
-    c1, c2 = one(SSIM_C1), one(SSIM_C2)
-    for i in range(h):
-        for j in range(w):
-            mx, my = mu_x[i, j], mu_y[i, j]
-            mx2 = mx * mx
-            a1[i, j] = one(2.0) * mx * my + c1
-            a2[i, j] = one(2.0) * (exy[i, j] - mx * my) + c2
-            b1[i, j] = mx2 + my * my + c1
-            b2[i, j] = exx[i, j] - mx2 + sig_y_c2[i, j]
-            s[i, j] = a1[i, j] * a2[i, j] / (b1[i, j] * b2[i, j])
+    ninth = one(1.0 / 9.0)
+    mx = (r[0, i, j] + r[0, i + 1, j] + r[0, i + 2, j]) * ninth
+    exx = (r[1, i, j] + r[1, i + 1, j] + r[1, i + 2, j]) * ninth
+    exy = (r[2, i, j] + r[2, i + 1, j] + r[2, i + 2, j]) * ninth
+    mx2 = mx * mx
+    a1 = one(2.0) * mx * my + one(SSIM_C1)
+    a2 = one(2.0) * (exy - mx * my) + one(SSIM_C2)
+    b1 = mx2 + my * my + one(SSIM_C1)
+    b2 = exx - mx2 + sig_y_c2
+    return mx, a1, a2, b1, b2, a1 * a2 / (b1 * b2)
 
 
 @_jit
@@ -115,21 +112,21 @@ def pe_forward(views_rp, xs_p, yp, mu_y, sig_y_c2, alpha, num_views, batch, out,
     w_ssim, w_l1 = one(alpha / (2.0 * c_n)), one((1.0 - alpha) / c_n)
     xp = np.empty((c_n, hp, wp), dtype=dt)
     dv = np.empty((c_n, hp, wp), dtype=dt)
-    planes = np.empty((6, h, w), dtype=dt)
+    r = np.empty((3, hp, w), dtype=dt)
     for k in range(k0, k1):
         b = k % batch
         _sample(views_rp[(k // batch) % num_views * batch + b], xs_p[k], xp, dv)
         acc = out[k]
         acc[:] = 0
         for c in range(c_n):
-            _ssim_planes(xp[c], yp[b, c], mu_y[b, c], sig_y_c2[b, c], planes[0], planes[1],
-                         planes[2], planes[3], planes[4], planes[5])
-            s = planes[5]
+            xc, yc, myc, syc = xp[c], yp[b, c], mu_y[b, c], sig_y_c2[b, c]
+            _row_sums(xc, yc, r)
             for i in range(h):
                 for j in range(w):
-                    sc = min(one(1.0), max(one(-1.0), s[i, j]))
+                    s = _ssim_terms(r, i, j, myc[i, j], syc[i, j])[5]
+                    sc = min(one(1.0), max(one(-1.0), s))
                     acc[i, j] += w_ssim * (one(1.0) - sc) + w_l1 * abs(
-                        xp[c, i + 1, j + 1] - yp[b, c, i + 1, j + 1])
+                        xc[i + 1, j + 1] - yc[i + 1, j + 1])
 
 
 @_jit
@@ -142,14 +139,15 @@ def pe_backward(views_rp, xs_p, yp, mu_y, sig_y_c2, alpha, num_views, batch, gra
     h, w = hp - 2, wp - 2
     dt = np.float32
     one = np.float32
+    ninth = one(1.0 / 9.0)
     g_ssim, w_l1 = one(-alpha / (2.0 * c_n)), one((1.0 - alpha) / c_n)
     xp = np.empty((c_n, hp, wp), dtype=dt)
     dv = np.empty((c_n, hp, wp), dtype=dt)
-    planes = np.empty((6, h, w), dtype=dt)
+    r = np.empty((3, hp, w), dtype=dt)
     # d loss / d (mu_x, E[x²], E[xy]) per output pixel, zero-padded by 2: the adjoint of the
-    # 3×3 mean is a 3×3 mean over these
+    # 3×3 mean is a 3×3 mean over these (r3: its horizontal sums)
     g3 = np.zeros((3, h + 4, w + 4), dtype=dt)
-    t3 = np.empty((3, hp, wp), dtype=dt)
+    r3 = np.empty((3, h + 4, wp), dtype=dt)
     for k in range(k0, k1):
         b = k % batch
         _sample(views_rp[(k // batch) % num_views * batch + b], xs_p[k], xp, dv)
@@ -157,29 +155,29 @@ def pe_backward(views_rp, xs_p, yp, mu_y, sig_y_c2, alpha, num_views, batch, gra
         acc = out[k]
         acc[:] = 0
         for c in range(c_n):
-            _ssim_planes(xp[c], yp[b, c], mu_y[b, c], sig_y_c2[b, c], planes[0], planes[1],
-                         planes[2], planes[3], planes[4], planes[5])
-            mu_x, a1, a2, b1, b2, s = (planes[0], planes[1], planes[2], planes[3], planes[4],
-                                       planes[5])
-            myc = mu_y[b, c]
+            xc, yc, dvc, myc, syc = xp[c], yp[b, c], dv[c], mu_y[b, c], sig_y_c2[b, c]
+            _row_sums(xc, yc, r)
             for i in range(h):
                 for j in range(w):
+                    mx, a1, a2, b1, b2, s = _ssim_terms(r, i, j, myc[i, j], syc[i, j])
                     # the clamp passes the gradient inside [-1, 1], bounds included
-                    inside = (s[i, j] >= one(-1.0)) and (s[i, j] <= one(1.0))
+                    inside = (s >= one(-1.0)) and (s <= one(1.0))
                     g_s = g[i, j] * g_ssim if inside else one(0.0)
-                    inv = g_s / (b1[i, j] * b2[i, j])
-                    g3[0, i + 2, j + 2] = one(2.0) * (myc[i, j] * (a2[i, j] - a1[i, j])
-                                                      - mu_x[i, j] * s[i, j]
-                                                      * (b2[i, j] - b1[i, j])) * inv
-                    g3[1, i + 2, j + 2] = -(s[i, j] / b2[i, j]) * g_s
-                    g3[2, i + 2, j + 2] = one(2.0) * a1[i, j] * inv
+                    inv = g_s / (b1 * b2)
+                    g3[0, i + 2, j + 2] = one(2.0) * (myc[i, j] * (a2 - a1)
+                                                      - mx * s * (b2 - b1)) * inv
+                    g3[1, i + 2, j + 2] = -(s / b2) * g_s
+                    g3[2, i + 2, j + 2] = one(2.0) * a1 * inv
             for m in range(3):
-                _box3(g3[m], t3[m])
-            xc, yc, dvc = xp[c], yp[b, c], dv[c]
+                for i in range(h + 4):
+                    for j in range(wp):
+                        r3[m, i, j] = g3[m, i, j] + g3[m, i, j + 1] + g3[m, i, j + 2]
             for i in range(hp):
                 for j in range(wp):
-                    gx = t3[0, i, j] + one(2.0) * xc[i, j] * t3[1, i, j] + yc[i, j] * t3[2, i, j]
-                    acc[i, j] += gx * dvc[i, j]
+                    t0 = (r3[0, i, j] + r3[0, i + 1, j] + r3[0, i + 2, j]) * ninth
+                    t1 = (r3[1, i, j] + r3[1, i + 1, j] + r3[1, i + 2, j]) * ninth
+                    t2 = (r3[2, i, j] + r3[2, i + 1, j] + r3[2, i + 2, j]) * ninth
+                    acc[i, j] += (t0 + one(2.0) * xc[i, j] * t1 + yc[i, j] * t2) * dvc[i, j]
             for i in range(h):  # L1 at the centre pixels; torch.sign(0) = 0
                 for j in range(w):
                     diff = xc[i + 1, j + 1] - yc[i + 1, j + 1]
