@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +28,7 @@ from dms_ray.reproduce import (
     training_jobs,
 )
 from dms_ray.reproduce import main as reproduce_main
+from dms_ray.reproduce.ablation import depth_overrides, job_for
 
 
 def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -142,10 +144,48 @@ def test_training_jobs_share_the_r_only_run_per_seed():
     assert len(keys) == len(set(keys))
     # per backbone: r + 3 oracle + 3 generated; the rescale backbone adds X=0.5, t23, t13,
     # all (x2); once per seed
-    assert len(jobs) == 2 * (2 * 7 + 2 * 4)
-    assert sum(j.views == ("r",) for j in jobs) == 2 * 2
+    # ... and the longer r-only run of the convergence check per backbone and seed
+    assert len(jobs) == 2 * (2 * 7 + 2 * 4 + 2)
+    assert sum(j.views == ("r",) and not j.steps for j in jobs) == 2 * 2
     assert all(j.source == "none" for j in jobs if j.views == ("r",))
     assert {j.row for j in jobs if j.seed == 0} == {j.row for j in jobs if j.seed == 1}
+    longer = [j for j in jobs if j.steps]
+    assert {(j.backbone, j.seed, j.steps) for j in longer} == {
+        (bb, seed, 2 * cfg.train_steps) for bb in ("pasmnet", "stereonet") for seed in (0, 1)}
+    assert all(j.views == ("r",) and j.row.endswith(f"-{2 * cfg.train_steps}steps") for j in longer)
+    assert jobs[len(jobs) // 2 - 1].steps  # each seed's block ends with its longer runs
+    overrides = depth_overrides(cfg, longer[0], Path("/w"))
+    assert f"train.max_steps={2 * cfg.train_steps}" in overrides
+    assert f"train.eval_every={cfg.train_steps // cfg.curve_points}" in overrides
+    off = make_config(quick=False, overrides=["convergence_factor=1"])
+    assert off.long_steps == 0 and not [j for j in training_jobs(off) if j.steps]
+
+
+def test_convergence_verdict_compares_the_longer_runs_beyond_the_noise():
+    """Known answers: longer runs lower beyond the seed spread = still improving; within it =
+    converged; the claim line names the verdict and both EPEs."""
+    from dms_ray.reproduce.tables import convergence_claims, convergence_rows, row_summaries
+
+    def results(short: list[float], long: list[float]) -> dict:
+        out = {}
+        for steps, epes in ((0, short), (200, long)):
+            for seed, e in enumerate(epes):
+                job = job_for("gwcnet", "oracle", ("r",), seed, steps)
+                out[job.key] = {"key": job.key, "row": job.row, "seed": seed,
+                                "metrics": {"epe_all": e},
+                                "curve": [{"step": 50.0, "epe_all": e + 1}, {"step": 100.0,
+                                                                             "epe_all": e}]}
+        return out
+
+    improving = results([2.0, 2.1, 1.9], [1.0, 1.1, 0.9])
+    flat = results([2.0, 2.1, 1.9], [2.05, 1.9, 2.0])
+    assert convergence_rows(row_summaries(improving), ["gwcnet"], 100, 200)[0][3] == "still improving"
+    assert convergence_rows(row_summaries(flat), ["gwcnet"], 100, 200)[0][3] == \
+        "converged (within noise)"
+    line = convergence_claims(flat, ["gwcnet"], 100, 200)[0]
+    assert "converged (within noise)" in line and "2.000 ± 0.100" in line and "200 steps" in line
+    one_seed = results([2.0], [1.0])
+    assert convergence_rows(row_summaries(one_seed), ["gwcnet"], 100, 200)[0][3] == "n < 2"
 
 
 def test_source_visibility_from_the_left_is_masks_for():

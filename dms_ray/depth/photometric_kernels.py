@@ -37,7 +37,10 @@ from dms_ray.depth.warped_error import SSIM_C1, SSIM_C2
 def _jit(fn):
     """numba.njit with the disk cache, serial and without the GIL: :func:`run_split` gives each
     thread a contiguous range of images (a ``parallel=True`` / ``prange`` version of these loops
-    aborted with a double free here, cause not found)."""
+    aborted with a double free here, cause not found). ``error_model="numpy"``: a division by
+    zero gives inf / nan instead of raising, so numba inserts no check before each division and
+    LLVM vectorises the SSIM loops (measured: forward and backward both about 2× faster, the
+    same bits)."""
     if not HAVE_NUMBA:
         return fn
     return numba.njit(cache=True, nogil=True, error_model="numpy",

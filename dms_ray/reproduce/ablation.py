@@ -20,17 +20,20 @@ from dms_ray.reproduce.scenes import EvalScene, held_out_scenes
 @dataclass(frozen=True)
 class TrainJob:
     """One stage-2 run: ``source`` is ``oracle``, ``generated`` or ``none`` (r only), trained
-    with ``seed`` (initial weights, batch order, augmentation)."""
+    with ``seed`` (initial weights, batch order, augmentation) for ``steps`` (0: the config's
+    ``train_steps``; set for the longer r-only runs of the convergence check)."""
 
     backbone: str
     source: str
     views: tuple[str, ...]
     seed: int = 0
+    steps: int = 0
 
     @property
     def row(self) -> str:
         """The table row this run is one seed of."""
-        return f"{self.backbone}-{self.source}-{'_'.join(self.views)}"
+        row = f"{self.backbone}-{self.source}-{'_'.join(self.views)}"
+        return f"{row}-{self.steps}steps" if self.steps else row
 
     @property
     def key(self) -> str:
@@ -41,13 +44,15 @@ class TrainJob:
         return self.views == ("r",)
 
 
-def job_for(backbone: str, source: str, views: tuple[str, ...], seed: int = 0) -> TrainJob:
-    return TrainJob(backbone, "none" if views == ("r",) else source, views, seed)
+def job_for(backbone: str, source: str, views: tuple[str, ...], seed: int = 0,
+            steps: int = 0) -> TrainJob:
+    return TrainJob(backbone, "none" if views == ("r",) else source, views, seed, steps)
 
 
 def training_jobs(cfg: ReproduceConfig) -> list[TrainJob]:
     """Every distinct run the tables need, once per training seed (the r-only row is shared by
-    both view sources), seed-major so that a partial run has whole seeds."""
+    both view sources), seed-major so that a partial run has whole seeds; each seed ends with
+    its longer r-only runs (``cfg.long_steps``) when the convergence check is on."""
     jobs: list[TrainJob] = []
     plan = [(bb, ABLATION_ROWS) for bb in cfg.backbones] + [(cfg.x_backbone, RESCALE_ROWS)]
     for seed in cfg.train_seeds:
@@ -57,17 +62,21 @@ def training_jobs(cfg: ReproduceConfig) -> list[TrainJob]:
                     job = job_for(bb, source, views, seed)
                     if job not in jobs:
                         jobs.append(job)
+        if cfg.long_steps:
+            jobs += [job_for(bb, "none", ("r",), seed, cfg.long_steps) for bb in cfg.backbones]
     return jobs
 
 
-def baseline_curves(results: dict[str, dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+def baseline_curves(results: dict[str, dict[str, Any]], steps: int = 0
+                    ) -> dict[str, list[dict[str, Any]]]:
     """The r-only runs that recorded a training curve, by backbone, in seed order (the other
-    runs carry only their final validation)."""
+    runs carry only their final validation): those of ``train_steps``, or with ``steps`` the
+    longer runs of the convergence check."""
     out: dict[str, list[dict[str, Any]]] = {}
     for r in sorted(results.values(), key=lambda r: (r.get("row", ""), r.get("seed", 0))):
         row = r.get("row", "")
         backbone = row.split("-")[0]
-        if r.get("curve") and row == job_for(backbone, "oracle", ("r",)).row:
+        if r.get("curve") and row == job_for(backbone, "oracle", ("r",), steps=steps).row:
             out.setdefault(backbone, []).append(r)
     return out
 
@@ -76,16 +85,21 @@ def depth_overrides(cfg: ReproduceConfig, job: TrainJob, work: Path) -> list[str
     views_src = "oracle" if job.source != "generated" else str(work / "views")
     return [f"data.path={work / 'shards'}", f"data.views={views_src}",
             f"data.use=[{','.join(job.views)}]", f"model.backbone={job.backbone}",
-            f"output={work / 'train' / job.key}", f"train.max_steps={cfg.train_steps}",
+            f"output={work / 'train' / job.key}", f"train.max_steps={steps_of(cfg, job)}",
             f"train.batch_size={cfg.batch_size}", f"train.lr={cfg.lr}",
             f"train.seed={job.seed}", f"train.eval_every={curve_every(cfg, job)}",
-            "train.checkpoint_every=0", f"train.log_every={max(1, cfg.train_steps // 5)}",
+            "train.checkpoint_every=0", f"train.log_every={max(1, steps_of(cfg, job) // 5)}",
             "train.num_threads=1", f"data.max_val={0 if curve_every(cfg, job) else 1}",
             "eval.pictures=0", "tracking.enabled=false"]
 
 
+def steps_of(cfg: ReproduceConfig, job: TrainJob) -> int:
+    return job.steps or cfg.train_steps
+
+
 def curve_every(cfg: ReproduceConfig, job: TrainJob) -> int:
-    """Validation interval of the r-only runs (their training curve); 0 for the others."""
+    """Validation interval of the r-only runs (their training curve; the longer runs validate
+    at the same steps and on past them); 0 for the others."""
     if not (job.baseline and cfg.curve_points):
         return 0
     return max(1, cfg.train_steps // cfg.curve_points)
@@ -125,7 +139,8 @@ def train_and_evaluate(task: dict[str, Any]) -> dict[str, Any]:
     from dms_ray.depth.loop import build_model, train_depth_inprocess
 
     cfg = from_dict(ReproduceConfig, task["cfg"])
-    job = TrainJob(task["backbone"], task["source"], tuple(task["views"]), task["seed"])
+    job = TrainJob(task["backbone"], task["source"], tuple(task["views"]), task["seed"],
+                   task.get("steps", 0))
     t0 = time.perf_counter()
     try:
         dcfg = load_config(DepthConfig, _resolve(cfg.depth_config),
@@ -152,4 +167,4 @@ def train_and_evaluate(task: dict[str, Any]) -> dict[str, Any]:
     return {"key": job.key, "row": job.row, "seed": job.seed, "metrics": metrics,
             "loss": float(result.get("loss", math.nan)), "curve": curve,
             "seconds": time.perf_counter() - t0, "train_seconds": train_s,
-            "sec_per_step": train_s / cfg.train_steps}
+            "sec_per_step": train_s / steps_of(cfg, job)}

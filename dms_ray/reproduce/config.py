@@ -67,6 +67,9 @@ class ReproduceConfig:
         a trend "holds" only when Welch's 95 % interval of the difference excludes 0.
     curve_points: held-out evaluations during each r-only run (its training curve, to show
         whether ``train_steps`` let the baseline converge); 0 = none.
+    convergence_factor: the r-only rows are trained again for this many times ``train_steps``
+        (same seeds): the baseline has converged when the longer runs are no better beyond the
+        seed noise; 0 or 1 = not checked.
     sgm_max_disp: SGM candidates on the synthetic scenes; middlebury_*: section 5.
     workers: processes for generation and training (1 = all in this process).
     """
@@ -90,6 +93,7 @@ class ReproduceConfig:
     lr: float = 1e-3
     train_seeds: tuple[int, ...] = (0, 1, 2)
     curve_points: int = 5
+    convergence_factor: int = 2
     sgm_max_disp: int = 16
     middlebury_scale: float = 0.5
     middlebury_max_disp: int = 64
@@ -105,8 +109,8 @@ class ReproduceConfig:
                                  "(one scene in ten is a val row)")
         if not self.train_seeds or len(set(self.train_seeds)) != len(self.train_seeds):
             raise ReproduceError(f"train_seeds {list(self.train_seeds)}: name distinct seeds")
-        if self.curve_points < 0:
-            raise ReproduceError("curve_points must be >= 0")
+        if self.curve_points < 0 or self.convergence_factor < 0:
+            raise ReproduceError("curve_points and convergence_factor must be >= 0")
         if self.train_steps < 1 or self.gen_steps < 1 or self.workers < 1:
             raise ReproduceError("train_steps, gen_steps and workers must be >= 1")
         if not 0 <= self.sheet_scene < self.num_eval:
@@ -115,6 +119,11 @@ class ReproduceConfig:
     @property
     def x_backbone(self) -> str:
         return self.rescale_backbone or self.backbones[0]
+
+    @property
+    def long_steps(self) -> int:
+        """Steps of the longer r-only runs (0: none)."""
+        return self.convergence_factor * self.train_steps if self.convergence_factor > 1 else 0
 
 
 PRESETS: dict[str, dict[str, Any]] = {

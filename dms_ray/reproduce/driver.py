@@ -216,7 +216,8 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
 
     def task(job: TrainJob) -> dict[str, Any]:
         return {"cfg": cfg_dict, "backbone": job.backbone, "source": job.source,
-                "views": list(job.views), "seed": job.seed, "work": str(work)}
+                "views": list(job.views), "seed": job.seed, "steps": job.steps,
+                "work": str(work)}
 
     def submit(pool: Any, job: TrainJob) -> Future:
         fut: Future = Future()
@@ -293,7 +294,7 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
                                                         region_methods.items()},
                                           ("r_hat", "ll", "rr", "c")), figs / "holes.png"),
              "ablation": plot_rows(summ, cfg.backbones, ABLATION_ROWS, figs / "ablation.png"),
-             "curves": plot_curves(results, figs / "curves.png"),
+             "curves": plot_curves(results, figs / "curves.png", cfg.long_steps),
              "rescale": plot_rows(summ, [cfg.x_backbone], RESCALE_ROWS, figs / "rescale_x.png"),
              "sgm": save_png(disparity_sheet(sheet_scene.sample, {k: v[cfg.sheet_scene] for k, v
                                                                   in sgm_disps.items()},

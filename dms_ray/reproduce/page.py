@@ -138,7 +138,8 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
               + T.trend_claims(summ, cfg.backbones, ABLATION_ROWS, "views are added")
               + T.trend_claims(summ, [cfg.x_backbone], RESCALE_ROWS,
                                "views at s = 1/X are added")
-              + T.convergence_claims(sec.results, cfg.backbones)
+              + T.convergence_claims(sec.results, cfg.backbones, cfg.train_steps,
+                                     cfg.long_steps)
               + T.sgm_claims(sec.sgm) + [middlebury_claim(sec.middlebury)])
     out += [f"- {c}" for c in claims] + [""]
     # --- 1. views
@@ -182,8 +183,17 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
                "The r-only row is one set of runs shared by both view sources. Generated views: "
                "DMSGenerator called directly on the training scenes, written as generated-view "
                "shards, read by stage 2 (`data.views`).")
-    out += ["", f"![ablation]({plots['ablation']})", "",
-            f"![r-only training curves]({plots['curves']})", ""]
+    out += ["", f"![ablation]({plots['ablation']})", ""]
+    out += ["**Has the r-only baseline converged?**", ""]
+    if cfg.long_steps:
+        out.append(f"The r-only rows trained again for {cfg.long_steps} steps (same seeds, the "
+                   "same cosine schedule stretched to the longer run) against the "
+                   f"{cfg.train_steps}-step rows every table uses, held-out EPE All: converged "
+                   "when the longer runs are not lower beyond Welch's 95 % interval.")
+        out += ["", T.convergence_table(summ, cfg.backbones, cfg.train_steps, cfg.long_steps)]
+    out += [f"![r-only training curves]({plots['curves']})", "",
+            "Validation EPE (the training shards' val rows) along each r-only run; dashed: the "
+            "longer runs.", ""]
     # --- 3. rescale
     out += [SECTIONS["rescale"], ""]
     out.append(T.trend_table(summ, [cfg.x_backbone], RESCALE_ROWS, T.rescale_columns()))

@@ -125,19 +125,25 @@ def plot_rows(summ: dict[str, dict[str, Any]], backbones: Sequence[str],
     return _save(plt, fig, path, dpi=100)
 
 
-def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
-    """Validation EPE against step of every r-only run (one panel per backbone, one line per
-    seed): does the baseline converge within the run?"""
+def plot_curves(results: dict[str, dict[str, Any]], path: Path, long_steps: int = 0) -> Path:
+    """Validation EPE against step of every r-only run (one panel per backbone, one colour per
+    seed; dashed: the longer runs of the convergence check): does the baseline converge?"""
     plt = _pyplot()
 
     by_backbone = baseline_curves(results)
+    longer = baseline_curves(results, long_steps) if long_steps else {}
     backbones = sorted(by_backbone) or ["(none)"]
     fig, axes = plt.subplots(1, len(backbones), figsize=(3.6 * len(backbones), 3.0),
                              squeeze=False)
     for ax, bb in zip(axes[0], backbones):
-        for r in by_backbone.get(bb, []):
+        for i, r in enumerate(by_backbone.get(bb, [])):
             ax.plot([c["step"] for c in r["curve"]], [c["epe_all"] for c in r["curve"]],
-                    marker="o", ms=3, label=f"seed {r['seed']}")
+                    marker="o", ms=3, color=f"C{i}", label=f"seed {r['seed']}")
+        for r in longer.get(bb, []):
+            seeds = [x["seed"] for x in by_backbone.get(bb, [])]
+            colour = f"C{seeds.index(r['seed'])}" if r["seed"] in seeds else "grey"
+            ax.plot([c["step"] for c in r["curve"]], [c["epe_all"] for c in r["curve"]],
+                    ls="--", marker=".", ms=3, color=colour, alpha=0.8)
         ax.set_title(f"{bb}, r only", fontsize=9)
         ax.set_xlabel("step")
         ax.set_ylabel("val EPE (px)")

@@ -254,18 +254,66 @@ def converged(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | No
     return before - last <= tol * before
 
 
-def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str]) -> list[str]:
+def convergence_rows(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
+                     steps: int, long_steps: int) -> list[tuple[str, Summary, Summary, str]]:
+    """Per backbone: the r-only row's held-out EPE All at ``steps`` and at ``long_steps`` (the
+    same seeds trained longer) and the verdict: **converged** when the longer runs are not lower
+    beyond the seed noise (Welch's 95 % interval), **still improving** when they are."""
+    out = []
+    for bb in backbones:
+        short = _summary(summ, bb, "oracle", ("r",), "epe_all")
+        row = summ.get(job_for(bb, "oracle", ("r",), steps=long_steps).row, {})
+        long = row.get("epe_all", Summary(math.nan, math.nan, 0))
+        verdict = {"lower": "still improving", "higher": "converged (longer is worse)",
+                   "within noise": "converged (within noise)"}.get(
+            lower_verdict(short, long), lower_verdict(short, long))
+        out.append((bb, short, long, verdict))
+    return out
+
+
+def convergence_table(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
+                      steps: int, long_steps: int) -> str:
+    body = []
+    for bb, short, long, verdict in convergence_rows(summ, backbones, steps, long_steps):
+        d = difference(short, long)
+        interval = (f"[{_signed(d.lo)}, {_signed(d.hi)}]" if math.isfinite(d.lo) else "n < 2")
+        body.append([bb, f"{short.text(3)} (n {short.n})", f"{long.text(3)} (n {long.n})",
+                     _signed(d.diff), interval, f"**{verdict}**"])
+    return table(["backbone", f"EPE All, {steps} steps", f"EPE All, {long_steps} steps",
+                  "change", "95 % interval", "verdict"], body)
+
+
+def _signed(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{v:+.3f}".replace("-", "−")
+
+
+def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str],
+                       steps: int = 0, long_steps: int = 0) -> list[str]:
+    """One line per backbone: with ``long_steps``, whether training the r-only row longer
+    lowers its held-out EPE beyond the noise (:func:`convergence_rows`); without, whether its
+    validation curve flattened (:func:`converged`). Each line gives the mean curve."""
     lines = []
     curves = baseline_curves(results)
+    long_curves = baseline_curves(results, long_steps) if long_steps else {}
+    judged = ({bb: (short, long, verdict) for bb, short, long, verdict in
+               convergence_rows(row_summaries(results), backbones, steps, long_steps)}
+              if long_steps else {})
     for bb in backbones:
-        runs = curves.get(bb, [])
+        runs = long_curves.get(bb) or curves.get(bb, [])
         if not runs:
+            continue
+        path = " → ".join(num(sum(r["curve"][i]["epe_all"] for r in runs) / len(runs), 2)
+                          for i in range(min(len(r["curve"]) for r in runs)))
+        if bb in judged and judged[bb][1].n:
+            short, long, verdict = judged[bb]
+            lines.append(f"r-only {bb} at {steps} steps: **{verdict}**: held-out EPE All "
+                         f"{short.text(3)} against {long.text(3)} after {long_steps} steps "
+                         f"({long.n} seed(s); mean validation EPE along the {long_steps}-step "
+                         f"runs: {path})")
             continue
         flags = [converged(r["curve"]) for r in runs]
         word = ("yes" if all(f is True for f in flags) else "no" if all(f is False for f in flags)
                 else "partly" if any(f is True for f in flags) else "not measured")
-        path = " → ".join(num(sum(r["curve"][i]["epe_all"] for r in runs) / len(runs), 2)
-                          for i in range(min(len(r["curve"]) for r in runs)))
         lines.append(f"r-only {bb} converged (the last two validation EPEs within 5 % of the two "
                      f"before; {len(runs)} seed(s)): {word} (mean EPE along training: {path})")
     return lines
