@@ -134,6 +134,24 @@ def test_tiny_model_shapes(tiny):
     torch.testing.assert_close(tiny.decode(z), x, rtol=0, atol=1e-6)
 
 
+def test_cast_keeps_modules_apart_and_warns_nothing(caplog):
+    """DMSModel.to(device, dtype, frozen_dtype) casts the UNet and the frozen parts separately,
+    without diffusers' "should be kept in float32" warning (printed on every dtype cast)."""
+    from diffusers.utils import logging as dlogging
+
+    model = build_tiny(seed=0)
+    dlogging.enable_propagation()  # diffusers' records reach caplog
+    try:
+        with caplog.at_level("WARNING"):
+            model.to("cpu", torch.float32, torch.float16)
+    finally:
+        dlogging.disable_propagation()
+    assert not [r for r in caplog.records if "kept in float32" in r.getMessage()]
+    assert next(model.unet.parameters()).dtype == torch.float32
+    assert next(model.text_encoder.parameters()).dtype == torch.float16
+    assert all(p.dtype == torch.float16 for p in model.vae.parameters())
+
+
 def test_save_load_roundtrip_is_bit_identical(tiny, tmp_path):
     folder = tiny.save(tmp_path / "m", info={"note": "test"})
     back = load(folder)

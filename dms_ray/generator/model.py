@@ -225,13 +225,17 @@ class DMSModel:
            frozen_dtype: torch.dtype | None = None) -> DMSModel:
         """Move all modules; ``frozen_dtype`` casts only the VAE/text encoder (e.g. fp16).
 
-        Only the arguments given are passed on: diffusers' ``ModelMixin.to`` warns about fp32
-        modules whenever a ``dtype`` keyword is present, even ``None`` on a device move.
+        Only the arguments given are passed on, and a cast goes through ``torch.nn.Module.to``:
+        diffusers' ``ModelMixin.to`` warns that "modules should be kept in float32" on every
+        ``dtype`` (its list of such modules defaults to ``[]``, never ``None``); its other
+        checks are for group offloading and quantisation, which these models do not use.
         """
         fd = frozen_dtype or dtype
         for module, dt in ((self.unet, dtype), (self.vae, fd), (self.text_encoder, fd)):
             kwargs = {k: v for k, v in (("device", device), ("dtype", dt)) if v is not None}
-            if kwargs:
+            if "dtype" in kwargs:
+                torch.nn.Module.to(module, **kwargs)
+            elif kwargs:
                 module.to(**kwargs)
         self._prompt_cache.clear()
         return self
