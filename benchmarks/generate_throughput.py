@@ -108,7 +108,7 @@ def main() -> None:
     gen = DMSGenerator(load(args.model), max_batch=defaults.unet_batch)
     load_s = time.perf_counter() - t0
     ray.init(log_to_driver=False)
-    actor_cpus = _actor_cpus(defaults)
+    actor_cpus = _actor_cpus(defaults, -(-args.samples // defaults.batch_size))
     sampler_s: list[float] = []
     loads: list[float] = []  # 1-minute load average before / between / after the sides
     jobs: list[Summary] = []
@@ -162,11 +162,11 @@ def main() -> None:
         print(f"wrote {update_section('generate_job', 'Generation job vs the bare sampler', body)}")
 
 
-def _actor_cpus(cfg: GenerateConfig) -> str:
+def _actor_cpus(cfg: GenerateConfig, units: int) -> str:
     """What the job's defaults give each actor on this cluster."""
-    from dms_ray.distributed.generate import actor_threads, alive_nodes, plan_actors
+    from dms_ray.distributed.generate import actor_threads, alive_nodes, model_bytes, plan_actors
 
-    _, res = plan_actors(cfg, alive_nodes(), 1)
+    _, res = plan_actors(cfg, alive_nodes(), units, model_bytes(cfg.model))
     return f"{res['num_cpus']:g} CPU, {actor_threads(cfg, res)} torch thread(s) each"
 
 

@@ -59,7 +59,7 @@ def test_generation_actors_follow_the_rule():
     assert plan_actors(GenerateConfig(cpus_per_actor=0.5), MIXED, 8)[0] == 2  # auto: one per GPU
     # no GPU: CPU-only actors, never num_gpus
     n, res = plan_actors(GenerateConfig(), CPU_ONLY, 8)
-    assert n >= 1 and "num_gpus" not in res
+    assert n >= 1 and "num_gpus" not in res and res["num_cpus"] <= 1.0
     assert plan_actors(GenerateConfig(actors=2), [{"CPU": 4.0, "GPU": 0.0}], 8) == (2, {"num_cpus": 1.0})
     # what would wait forever is refused: 2 x (1 CPU + 1 GPU) on a 1-CPU GPU node; 3 actors, 2 GPUs
     with pytest.raises(ResourceError, match="would wait forever"):

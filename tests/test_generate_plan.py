@@ -22,14 +22,41 @@ def cpu_nodes(*cpus: float) -> list[dict[str, float]]:
 
 
 def test_auto_actors_on_cpus_leave_room_for_the_decode_tasks():
-    # cpus_per_actor=auto: one actor per node on its CPUs less the decode share
-    assert plan_actors(cfg(), cpu_nodes(2), units=10) == (1, {"num_cpus": 1.5})
-    assert plan_actors(cfg(), cpu_nodes(4, 4), units=10) == (2, {"num_cpus": 3.5})
+    # cpus_per_actor=auto: a node's CPUs less the decode share, one 1-thread actor per core
+    assert plan_actors(cfg(), cpu_nodes(2), units=10) == (2, {"num_cpus": 0.75})
+    assert plan_actors(cfg(), cpu_nodes(4, 4), units=10) == (8, {"num_cpus": 0.875})
+    assert plan_actors(cfg(), cpu_nodes(3), units=10) == (3, {"num_cpus": 2.5 / 3})
+    # ... fewer actors with more threads each for few work units: never an idle core
+    assert plan_actors(cfg(), cpu_nodes(2), units=1) == (1, {"num_cpus": 1.5})
+    assert plan_actors(cfg(), cpu_nodes(4, 4), units=4) == (4, {"num_cpus": 1.75})
+    assert plan_actors(cfg(), cpu_nodes(1), units=4) == (1, {"num_cpus": 0.5})
     assert plan_actors(cfg(actors=2), cpu_nodes(4), units=10) == (2, {"num_cpus": 1.0})
     c1 = cfg(cpus_per_actor=1)
     assert plan_actors(c1, cpu_nodes(4, 4), units=10)[0] == 7  # 8 CPUs, 0.5 kept for decoding
     assert plan_actors(c1, cpu_nodes(4, 4), units=3)[0] == 3  # never more actors than units
     assert plan_actors(cfg(cpus_per_actor=0.5), cpu_nodes(1, 1), units=8)[0] == 3
+
+
+def test_auto_cpu_actors_are_capped_by_node_memory():
+    """No more actors per node than half its memory holds copies of the model."""
+    node = [{"CPU": 16.0, "GPU": 0.0, "memory": 64e9}]
+    assert plan_actors(cfg(), node, units=100)[0] == 16  # no model size given: one per core
+    n, res = plan_actors(cfg(), node, units=100, actor_bytes=10e9)  # 32 GB / 10 GB: 3
+    assert n == 3 and res["num_cpus"] == 15.5 / 3
+    assert actor_threads(cfg(), res) == 6
+    assert plan_actors(cfg(), node, units=100, actor_bytes=100e9)[0] == 1
+
+
+def test_model_bytes_counts_the_weight_files(tmp_path):
+    from dms_ray.distributed.generate import model_bytes
+
+    (tmp_path / "unet").mkdir()
+    (tmp_path / "unet" / "diffusion_pytorch_model.safetensors").write_bytes(b"x" * 1000)
+    (tmp_path / "vae").mkdir()
+    (tmp_path / "vae" / "diffusion_pytorch_model.bin").write_bytes(b"x" * 500)
+    (tmp_path / "unet" / "config.json").write_text("{}")
+    assert model_bytes(str(tmp_path)) == 3000.0
+    assert 10e6 < model_bytes("tiny") < 100e6  # the bundled model: 11 MB UNet in fp16
 
 
 def test_an_actor_samples_on_the_cpus_it_was_given():

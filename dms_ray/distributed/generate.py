@@ -43,6 +43,7 @@ from dms_ray.generator.plan import (
     Plan,
     existing_views,
     generator_id,
+    model_folder,
     plan_work,
     view_keys,
     work_units,
@@ -57,8 +58,9 @@ class ResourceError(ValueError):
 
 
 def alive_nodes() -> list[dict[str, float]]:
-    """CPU / GPU totals of each alive node."""
-    return [{"CPU": float(n["Resources"].get("CPU", 0)), "GPU": float(n["Resources"].get("GPU", 0))}
+    """CPU / GPU totals and memory (bytes, Ray's ``memory`` resource) of each alive node."""
+    return [{"CPU": float(n["Resources"].get("CPU", 0)), "GPU": float(n["Resources"].get("GPU", 0)),
+             "memory": float(n["Resources"].get("memory", 0))}
             for n in ray.nodes() if n.get("Alive")]
 
 
@@ -81,17 +83,31 @@ def _place(nodes: list[dict[str, float]], n: int, cpus: float, gpus: float, spre
     return [f[0] for f in free]
 
 
-def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int
-                ) -> tuple[int, dict[str, float]]:
+def cpu_actors_per_node(free_cpus: float, units_per_node: int, memory: float = 0.0,
+                        actor_bytes: float = 0.0) -> int:
+    """Actors per CPU-only node: one per core of the node's ``free_cpus`` (rounded), each
+    sampling on one thread (measured with the bundled model on 2 cores: two 1-thread processes
+    make 1.32x the views/s of one 2-thread process); fewer when there are fewer work units per
+    node (each then samples on more threads), and no more than half the node's ``memory`` holds
+    at ``actor_bytes`` each."""
+    k = max(1, min(int(free_cpus + 0.5), units_per_node))
+    if memory > 0 and actor_bytes > 0:
+        k = min(k, max(1, int(0.5 * memory // actor_bytes)))
+    return k
+
+
+def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int,
+                actor_bytes: float = 0.0) -> tuple[int, dict[str, float]]:
     """Actor count and per-actor resources, checked against what the nodes have.
 
     ``actors=auto``: one per GPU, or on a CPU-only cluster as many as the CPUs allow beside one
     decode task (never more than there are work units). ``cpus_per_actor=auto``: 1 beside a GPU
     or with an explicit actor count; on a CPU-only cluster with ``actors=auto`` the smallest
-    node's CPUs less ``decode_cpus``, so each node runs one actor that samples on its cores
-    (:func:`actor_threads`) instead of a one-thread actor beside idle ones. The decode tasks
-    (``decode_cpus`` each) must still find a node with room however Ray places the actors
-    (packed or spread); when they would not, or the actors do not fit at all,
+    node's CPUs less ``decode_cpus``, shared by :func:`cpu_actors_per_node` actors: one per
+    core, or fewer with more threads each (:func:`actor_threads`) when there are few work units
+    or the node's memory holds fewer copies of the model (``actor_bytes``, :func:`model_bytes`).
+    The decode tasks (``decode_cpus`` each) must still find a node with room however Ray places
+    the actors (packed or spread); when they would not, or the actors do not fit at all,
     :class:`ResourceError` says what fits instead of letting the job wait forever."""
     total_cpu = sum(nd["CPU"] for nd in nodes)
     total_gpu = int(sum(nd["GPU"] for nd in nodes))
@@ -100,11 +116,15 @@ def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int
     if cfg.cpus_per_actor != "auto":
         c = float(cfg.cpus_per_actor)
     elif auto and not total_gpu and nodes:
-        c = max(min(nd["CPU"] for nd in nodes) - d, min(d, 1.0))
+        smallest = min(nodes, key=lambda nd: nd["CPU"])
+        free = smallest["CPU"] - d
+        k = cpu_actors_per_node(free, math.ceil(units / len(nodes)),
+                                smallest.get("memory", 0.0), actor_bytes)
+        c = max(free / k, min(d, 1.0))
     else:
         c = 1.0
     if auto:
-        n = total_gpu if total_gpu else (int((total_cpu - d) // c) if c > 0 else len(nodes))
+        n = total_gpu if total_gpu else (int((total_cpu - d) / c + 1e-9) if c > 0 else len(nodes))
         n = max(1, min(n, units))
     else:
         n = int(cfg.actors)
@@ -128,6 +148,14 @@ def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int
                 f"What fits: {hint} (or a smaller decode_cpus)")
     res = {"num_cpus": c, **({"num_gpus": 1} if gpu else {})}
     return n, res
+
+
+def model_bytes(name: str) -> float:
+    """Memory one actor's model takes, estimated without loading it: twice its weight files
+    (fp16 files load as fp32; fp32 files leave the same again for activations)."""
+    folder = model_folder(name)
+    files = [f for f in folder.rglob("*") if f.suffix in (".safetensors", ".bin", ".pt")]
+    return 2.0 * sum(f.stat().st_size for f in files if f.is_file())
 
 
 def actor_threads(cfg: GenerateConfig, res: dict[str, float], pinned: int = 0) -> int:
@@ -211,7 +239,7 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
     aborted = ""
     stages: dict[str, float] = {}
     if units:
-        n_actors, res = plan_actors(cfg, alive_nodes(), len(units))
+        n_actors, res = plan_actors(cfg, alive_nodes(), len(units), model_bytes(cfg.model))
         threads = actor_threads(cfg, res, pinned_threads())
         log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
         picture_ids = frozenset(list(plan.todo)[: cfg.pictures])

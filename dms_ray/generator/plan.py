@@ -43,7 +43,8 @@ class GenerateConfig:
     unet_batch: int = 16  # max views per UNet forward
     actors: Literal["auto"] | int = "auto"  # auto: one per GPU, else what the CPUs allow
     # CPUs of each actor. auto: 1 beside a GPU; on a CPU-only cluster with actors=auto, a node's
-    # CPUs less decode_cpus (one actor per node that uses its cores); with actors=N, 1 each
+    # CPUs less decode_cpus shared by one 1-thread actor per core (fewer, with more threads,
+    # for few work units or when the node's memory holds fewer models); with actors=N, 1 each
     cpus_per_actor: Literal["auto"] | float = "auto"
     decode_cpus: float = 0.5  # CPU of each decode task (kept free beside the actors)
     threads: int = 0  # torch threads of each actor (0 = its CPUs, rounded up)
@@ -96,12 +97,17 @@ def view_keys(cfg: GenerateConfig, gen_id: str) -> dict[str, str]:
             for n, s in cfg.specs.items()}
 
 
+def model_folder(name: str) -> Path:
+    """The folder of generator ``name``: the bundled model for ``tiny``, else the path."""
+    from dms_ray.generator.model import ASSETS
+
+    return ASSETS / "tiny" if name == "tiny" else Path(name)
+
+
 def generator_id(name: str) -> str:
     """A stable id for a generator checkpoint, from its UNet files (names, sizes, first MiB),
     without loading the weights: "tiny-<digest>" or "<folder name>-<digest>"."""
-    from dms_ray.generator.model import ASSETS
-
-    folder = ASSETS / "tiny" if name == "tiny" else Path(name)
+    folder = model_folder(name)
     unet = folder / "unet"
     if not unet.is_dir():
         raise FileNotFoundError(f"{folder}: no unet/ folder (not a DMS checkpoint)")
