@@ -37,6 +37,15 @@ def test_auto_actors_on_cpus_leave_room_for_the_decode_tasks():
     assert plan_actors(cfg(cpus_per_actor=0.5), cpu_nodes(1, 1), units=8)[0] == 3
 
 
+def test_few_units_go_one_per_actor():
+    """With at most two units per actor an actor takes one at a time, so the first actor ready
+    cannot take two and leave another idle; with more, two (sampling overlaps the writes)."""
+    from dms_ray.distributed.generate import calls_per_actor
+
+    assert calls_per_actor(2, 2) == 1 and calls_per_actor(4, 2) == 1 and calls_per_actor(1, 1) == 1
+    assert calls_per_actor(5, 2) == 2 and calls_per_actor(64, 2) == 2 and calls_per_actor(3, 1) == 2
+
+
 def test_auto_cpu_actors_are_capped_by_node_memory():
     """No more actors per node than half its memory holds copies of the model."""
     node = [{"CPU": 16.0, "GPU": 0.0, "memory": 64e9}]

@@ -150,6 +150,14 @@ def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int,
     return n, res
 
 
+def calls_per_actor(units: int, actors: int) -> int:
+    """Units an actor takes at once: 2, so that one samples on the actor's sampler thread while
+    the other encodes and writes its part; 1 when there are at most two units per actor, where
+    the first actor ready would otherwise take two units and leave a later one idle (seen: a
+    5-sample job of 2 units on 2 actors ran both units on one actor)."""
+    return 2 if units > 2 * actors else 1
+
+
 def model_bytes(name: str) -> float:
     """Memory one actor's model takes, estimated without loading it: twice its weight files
     (fp16 files load as fp32; fp32 files leave the same again for activations)."""
@@ -247,13 +255,13 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
                                  override_num_blocks=len(units))
         ds = ds.map_batches(PrepareUnits(units, plan.todo, {s: sources[s] for s in plan.todo}, loader),
                             batch_size=None, num_cpus=cfg.decode_cpus)
-        # Two calls per actor at once: the ViewWriter's lock lets one sample while the other
-        # encodes and writes its part. Ray Data spreads actors over the nodes by default.
+        # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2.
         ds = ds.map_batches(
             ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads),
             batch_format="pyarrow", batch_size=None,
-            compute=ray.data.ActorPoolStrategy(size=n_actors, max_concurrent_calls_per_actor=2,
-                                               enable_true_multi_threading=True),
+            compute=ray.data.ActorPoolStrategy(
+                size=n_actors, max_concurrent_calls_per_actor=calls_per_actor(len(units), n_actors),
+                enable_true_multi_threading=True),
             **res,
         )
         # 5. run, streaming status rows back to the driver (a unit run twice reports twice)
