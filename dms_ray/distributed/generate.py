@@ -154,7 +154,8 @@ def calls_per_actor(units: int, actors: int) -> int:
     """Units an actor takes at once: 2, so that one samples on the actor's sampler thread while
     the other encodes and writes its part; 1 when there are at most two units per actor, where
     the first actor ready would otherwise take two units and leave a later one idle (seen: a
-    5-sample job of 2 units on 2 actors ran both units on one actor)."""
+    5-sample job of 2 units on 2 actors ran both units on one actor). Also the tasks queued at
+    an actor, so that a unit waits in Ray Data's queue for the next actor free instead."""
     return 2 if units > 2 * actors else 1
 
 
@@ -255,12 +256,15 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
                                  override_num_blocks=len(units))
         ds = ds.map_batches(PrepareUnits(units, plan.todo, {s: sources[s] for s in plan.todo}, loader),
                             batch_size=None, num_cpus=cfg.decode_cpus)
-        # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2.
+        # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
+        # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready
+        # took both units of a 2-unit job and the idle second actor was released)
+        calls = calls_per_actor(len(units), n_actors)
         ds = ds.map_batches(
             ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads),
             batch_format="pyarrow", batch_size=None,
             compute=ray.data.ActorPoolStrategy(
-                size=n_actors, max_concurrent_calls_per_actor=calls_per_actor(len(units), n_actors),
+                size=n_actors, max_concurrent_calls_per_actor=calls, max_tasks_in_flight_per_actor=calls,
                 enable_true_multi_threading=True),
             **res,
         )
