@@ -139,7 +139,7 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
               + T.trend_claims(summ, [cfg.x_backbone], RESCALE_ROWS,
                                "views at s = 1/X are added")
               + T.convergence_claims(sec.results, cfg.backbones, cfg.train_steps,
-                                     cfg.long_steps)
+                                     cfg.long_steps, summ)
               + T.sgm_claims(sec.sgm) + [middlebury_claim(sec.middlebury)])
     out += [f"- {c}" for c in claims] + [""]
     # --- 1. views

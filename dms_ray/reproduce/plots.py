@@ -136,12 +136,12 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path, long_steps: int 
     fig, axes = plt.subplots(1, len(backbones), figsize=(3.6 * len(backbones), 3.0),
                              squeeze=False)
     for ax, bb in zip(axes[0], backbones):
-        for i, r in enumerate(by_backbone.get(bb, [])):
+        colours = {r["seed"]: f"C{i}" for i, r in enumerate(by_backbone.get(bb, []))}
+        for r in by_backbone.get(bb, []):
             ax.plot([c["step"] for c in r["curve"]], [c["epe_all"] for c in r["curve"]],
-                    marker="o", ms=3, color=f"C{i}", label=f"seed {r['seed']}")
+                    marker="o", ms=3, color=colours[r["seed"]], label=f"seed {r['seed']}")
         for r in longer.get(bb, []):
-            seeds = [x["seed"] for x in by_backbone.get(bb, [])]
-            colour = f"C{seeds.index(r['seed'])}" if r["seed"] in seeds else "grey"
+            colour = colours.get(r["seed"], "grey")
             ax.plot([c["step"] for c in r["curve"]], [c["epe_all"] for c in r["curve"]],
                     ls="--", marker=".", ms=3, color=colour, alpha=0.8)
         ax.set_title(f"{bb}, r only", fontsize=9)

@@ -254,6 +254,10 @@ def converged(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | No
     return before - last <= tol * before
 
 
+_CONVERGENCE_WORDS = {"lower": "still improving", "higher": "converged (longer is worse)",
+                      "within noise": "converged (within noise)"}
+
+
 def convergence_rows(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
                      steps: int, long_steps: int) -> list[tuple[str, Summary, Summary, str]]:
     """Per backbone: the r-only row's held-out EPE All at ``steps`` and at ``long_steps`` (the
@@ -264,10 +268,8 @@ def convergence_rows(summ: dict[str, dict[str, Summary]], backbones: Sequence[st
         short = _summary(summ, bb, "oracle", ("r",), "epe_all")
         row = summ.get(job_for(bb, "oracle", ("r",), steps=long_steps).row, {})
         long = row.get("epe_all", Summary(math.nan, math.nan, 0))
-        verdict = {"lower": "still improving", "higher": "converged (longer is worse)",
-                   "within noise": "converged (within noise)"}.get(
-            lower_verdict(short, long), lower_verdict(short, long))
-        out.append((bb, short, long, verdict))
+        verdict = lower_verdict(short, long)
+        out.append((bb, short, long, _CONVERGENCE_WORDS.get(verdict, verdict)))
     return out
 
 
@@ -288,15 +290,18 @@ def _signed(v: float) -> str:
 
 
 def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str],
-                       steps: int = 0, long_steps: int = 0) -> list[str]:
+                       steps: int = 0, long_steps: int = 0,
+                       summ: dict[str, dict[str, Summary]] | None = None) -> list[str]:
     """One line per backbone: with ``long_steps``, whether training the r-only row longer
     lowers its held-out EPE beyond the noise (:func:`convergence_rows`); without, whether its
-    validation curve flattened (:func:`converged`). Each line gives the mean curve."""
+    validation curve flattened (:func:`converged`). Each line gives the mean curve. ``summ``:
+    :func:`row_summaries` of ``results`` when the caller already has it."""
     lines = []
     curves = baseline_curves(results)
     long_curves = baseline_curves(results, long_steps) if long_steps else {}
     judged = ({bb: (short, long, verdict) for bb, short, long, verdict in
-               convergence_rows(row_summaries(results), backbones, steps, long_steps)}
+               convergence_rows(summ if summ is not None else row_summaries(results),
+                                backbones, steps, long_steps)}
               if long_steps else {})
     for bb in backbones:
         runs = long_curves.get(bb) or curves.get(bb, [])
