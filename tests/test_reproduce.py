@@ -163,7 +163,7 @@ def test_training_jobs_share_the_r_only_run_per_seed():
 
 def test_convergence_verdict_compares_the_longer_runs_beyond_the_noise():
     """Known answers: longer runs lower beyond the seed spread = still improving; within it =
-    converged; the claim line names the verdict and both EPEs."""
+    no gain beyond the noise; the claim line names the verdict, both EPEs and the change."""
     from dms_ray.reproduce.tables import convergence_claims, convergence_rows, row_summaries
 
     def results(short: list[float], long: list[float]) -> dict:
@@ -181,9 +181,10 @@ def test_convergence_verdict_compares_the_longer_runs_beyond_the_noise():
     flat = results([2.0, 2.1, 1.9], [2.05, 1.9, 2.0])
     assert convergence_rows(row_summaries(improving), ["gwcnet"], 100, 200)[0][3] == "still improving"
     assert convergence_rows(row_summaries(flat), ["gwcnet"], 100, 200)[0][3] == \
-        "converged (within noise)"
+        "no gain beyond the noise"
     line = convergence_claims(flat, ["gwcnet"], 100, 200)[0]
-    assert "converged (within noise)" in line and "2.000 ± 0.100" in line and "200 steps" in line
+    assert "no gain beyond the noise" in line and "2.000 ± 0.100" in line and "200 steps" in line
+    assert "mean −0.8 %" in line  # (2.05 + 1.9 + 2.0) / 3 = 1.983 against 2.0
     one_seed = results([2.0], [1.0])
     assert convergence_rows(row_summaries(one_seed), ["gwcnet"], 100, 200)[0][3] == "n < 2"
 

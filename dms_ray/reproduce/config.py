@@ -131,11 +131,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"mode": "quick", "num_eval": 4, "num_train_scenes": 12, "gen_steps": 4,
               "backbones": ["stereonet"], "train_steps": 15, "train_seeds": [0],
               "curve_points": 3, "middlebury_repeats": 1},
-    # 82.6 min on an idle 2-core machine before the convergence check existed (RESULTS.md
-    # records the time each run took): 87 stage-2 runs at 0.25-0.5 s per step on one thread
-    # each. gwcnet is the third backbone because it costs 0.40 s per step against raft_stereo's
-    # 0.67 at these widths. The convergence check adds 9 r-only runs at twice the steps
-    # (estimated +10 min; the numba loss kernels since made the 4-view steps 25-35 % faster).
+    # 85.0 min on an idle 2-core machine (RESULTS.md records the time each run took): 96
+    # stage-2 runs at 0.2-0.5 s per step on one thread each, 9 of them the convergence check's
+    # r-only runs at twice the steps. gwcnet is the third backbone because it costs 0.3-0.4 s
+    # per step against raft_stereo's 0.67 at these widths. 500 steps for every row would double
+    # the stage-2 time (about 2.7 h here).
     "full": {"mode": "full"},
 }
 

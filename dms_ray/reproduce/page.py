@@ -188,8 +188,10 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
     if cfg.long_steps:
         out.append(f"The r-only rows trained again for {cfg.long_steps} steps (same seeds, the "
                    "same cosine schedule stretched to the longer run) against the "
-                   f"{cfg.train_steps}-step rows every table uses, held-out EPE All: converged "
-                   "when the longer runs are not lower beyond Welch's 95 % interval.")
+                   f"{cfg.train_steps}-step rows every table uses, held-out EPE All: still "
+                   "improving when the longer runs are lower beyond Welch's 95 % interval, no "
+                   "gain beyond the noise when they are not (a mean several percent lower may "
+                   "still hide in the noise of a few seeds: read the change beside it).")
         out += ["", T.convergence_table(summ, cfg.backbones, cfg.train_steps, cfg.long_steps)]
     out += [f"![r-only training curves]({plots['curves']})", "",
             "Validation EPE (the training shards' val rows) along each r-only run; dashed: the "

@@ -254,15 +254,17 @@ def converged(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | No
     return before - last <= tol * before
 
 
+# "within noise" is not called converged: at n = 3 a mean 10-15 % lower can be within it
 _CONVERGENCE_WORDS = {"lower": "still improving", "higher": "converged (longer is worse)",
-                      "within noise": "converged (within noise)"}
+                      "within noise": "no gain beyond the noise"}
 
 
 def convergence_rows(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
                      steps: int, long_steps: int) -> list[tuple[str, Summary, Summary, str]]:
     """Per backbone: the r-only row's held-out EPE All at ``steps`` and at ``long_steps`` (the
-    same seeds trained longer) and the verdict: **converged** when the longer runs are not lower
-    beyond the seed noise (Welch's 95 % interval), **still improving** when they are."""
+    same seeds trained longer) and the verdict: **still improving** when the longer runs are
+    lower beyond the seed noise (Welch's 95 % interval), **no gain beyond the noise** when they
+    are not, **converged (longer is worse)** when they are higher beyond it."""
     out = []
     for bb in backbones:
         short = _summary(summ, bb, "oracle", ("r",), "epe_all")
@@ -289,6 +291,10 @@ def _signed(v: float) -> str:
     return "–" if not math.isfinite(v) else f"{v:+.3f}".replace("-", "−")
 
 
+def _signed_pct(v: float) -> str:
+    return "–" if not math.isfinite(v) else f"{v:+.1f} %".replace("-", "−")
+
+
 def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str],
                        steps: int = 0, long_steps: int = 0,
                        summ: dict[str, dict[str, Summary]] | None = None) -> list[str]:
@@ -311,8 +317,10 @@ def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[s
                           for i in range(min(len(r["curve"]) for r in runs)))
         if bb in judged and judged[bb][1].n:
             short, long, verdict = judged[bb]
-            lines.append(f"r-only {bb} at {steps} steps: **{verdict}**: held-out EPE All "
-                         f"{short.text(3)} against {long.text(3)} after {long_steps} steps "
+            rel = (f"; mean {_signed_pct(100 * (long.mean / short.mean - 1))}"
+                   if short.mean else "")
+            lines.append(f"r-only {bb} at {steps} steps: **{verdict}** from {long_steps} steps: "
+                         f"held-out EPE All {short.text(3)} against {long.text(3)}{rel} "
                          f"({long.n} seed(s); mean validation EPE along the {long_steps}-step "
                          f"runs: {path})")
             continue
