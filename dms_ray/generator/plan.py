@@ -129,19 +129,9 @@ def existing_views(views_dir: Path) -> dict[tuple[str, str], str]:
 
 
 def work_units(sample_ids: list[str], batch_size: int) -> list[list[str]]:
-    """The samples to do in units of at most ``batch_size``: each unit is one Ray block, one
-    actor call and one Parquet part, so every actor gets work and a failure re-runs one unit
-    only. The fewest units that hold them, as even as can be (sizes differ by at most one): 5
-    samples in units of 4 are 3 + 2, not 4 + 1, so the actor with the small unit does not idle
-    while the other finishes."""
-    n = -(-len(sample_ids) // batch_size)
-    size, extra = divmod(len(sample_ids), n) if n else (0, 0)
-    out, i = [], 0
-    for k in range(n):
-        j = i + size + (k < extra)
-        out.append(sample_ids[i:j])
-        i = j
-    return out
+    """The samples to do in units of ``batch_size``: each unit is one Ray block, one actor call
+    and one Parquet part, so every actor gets work and a failure re-runs one unit only."""
+    return [sample_ids[i:i + batch_size] for i in range(0, len(sample_ids), batch_size)]
 
 
 @dataclass
