@@ -291,10 +291,6 @@ def _signed(v: float) -> str:
     return "–" if not math.isfinite(v) else f"{v:+.3f}".replace("-", "−")
 
 
-def _signed_pct(v: float) -> str:
-    return "–" if not math.isfinite(v) else f"{v:+.1f} %".replace("-", "−")
-
-
 def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str],
                        steps: int = 0, long_steps: int = 0,
                        summ: dict[str, dict[str, Summary]] | None = None) -> list[str]:
@@ -317,10 +313,9 @@ def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[s
                           for i in range(min(len(r["curve"]) for r in runs)))
         if bb in judged and judged[bb][1].n:
             short, long, verdict = judged[bb]
-            rel = (f"; mean {_signed_pct(100 * (long.mean / short.mean - 1))}"
-                   if short.mean else "")
             lines.append(f"r-only {bb} at {steps} steps: **{verdict}** from {long_steps} steps: "
-                         f"held-out EPE All {short.text(3)} against {long.text(3)}{rel} "
+                         f"held-out EPE All {short.text(3)} against {long.text(3)}; mean "
+                         f"{paper.pct(paper.relative(short.mean, long.mean))} "
                          f"({long.n} seed(s); mean validation EPE along the {long_steps}-step "
                          f"runs: {path})")
             continue
