@@ -164,9 +164,10 @@ def main() -> None:
 
 def _actor_cpus(cfg: GenerateConfig, units: int) -> str:
     """What the job's defaults give each actor on this cluster."""
-    from dms_ray.distributed.generate import actor_threads, alive_nodes, model_bytes, plan_actors
+    from dms_ray.distributed.cluster import node_resources
+    from dms_ray.distributed.generate import actor_threads, model_bytes, plan_actors
 
-    _, res = plan_actors(cfg, alive_nodes(), units, model_bytes(cfg.model))
+    _, res = plan_actors(cfg, node_resources(), units, model_bytes(cfg.model))
     return f"{res['num_cpus']:g} CPU, {actor_threads(cfg, res)} torch thread(s) each"
 
 

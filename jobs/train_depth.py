@@ -17,7 +17,7 @@ from dms_ray.data.shards import ShardError
 from dms_ray.depth.config import FLAGS, DepthConfig
 from dms_ray.depth.data import DepthDataError
 from dms_ray.depth.loop import summary_line, train_depth_inprocess
-from dms_ray.distributed.train_depth import train_depth
+from dms_ray.distributed.train_depth import ResourceError, train_depth
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     try:  # data problems found before training (missing views, no shards) are user errors
         with tracking.stop_signals():  # SIGTERM unwinds like Ctrl-C: the MLflow run ends KILLED
             result = train_depth_inprocess(cfg) if args.in_process else train_depth(cfg)
-    except (DepthDataError, ShardError) as exc:
+    except (DepthDataError, ShardError, ResourceError) as exc:
         return fail("train_depth", exc)
     except tracking.Interrupted as exc:
         return fail("train_depth", exc, exc.exit_code)

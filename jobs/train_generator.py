@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dms_ray import tracking
 from dms_ray.cli import config_from_args, fail, job_parser
-from dms_ray.distributed.train_generator import run
+from dms_ray.distributed.train_generator import ResourceError, run
 from dms_ray.generator.checkpoints import InitFromError, export_model
 from dms_ray.generator.config import FLAGS, GeneratorJobConfig
 from dms_ray.generator.tiny_data import tiny_training_shards
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with tracking.stop_signals():  # SIGTERM unwinds like Ctrl-C: the MLflow run ends KILLED
             result = run(cfg)
-    except (InitFromError, tracking.Interrupted) as exc:  # a bad train.init_from: exit 2
+    except (InitFromError, ResourceError, tracking.Interrupted) as exc:  # user errors: exit 2
         return fail("train_generator", exc, getattr(exc, "exit_code", 2))
     print(f"done: global_step {int(result.get('global_step', 0))}, checkpoint {result.get('checkpoint')}")
     if args.export and result.get("checkpoint"):

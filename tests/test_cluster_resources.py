@@ -22,8 +22,8 @@ from pathlib import Path
 
 import pytest
 
-from dms_ray.distributed.cluster import use_gpus, worker_resources
-from dms_ray.distributed.generate import ResourceError, plan_actors
+from dms_ray.distributed.cluster import ResourceError, use_gpus, worker_resources
+from dms_ray.distributed.generate import plan_actors
 from dms_ray.generator.plan import GenerateConfig
 
 REPO = Path(__file__).resolve().parent.parent
@@ -69,18 +69,51 @@ def test_generation_actors_follow_the_rule():
 
 
 def test_train_workers_follow_the_rule_and_must_fit_the_nodes():
-    assert worker_resources("auto", 2, 0.5, MIXED) == (True, {"CPU": 0.5, "GPU": 1.0})
-    assert worker_resources("yes", 1, 1.0, MIXED) == (True, {"CPU": 1.0, "GPU": 1.0})
-    assert worker_resources("auto", 3, 0.5, MIXED) == (False, {"CPU": 0.5})  # 3 > 2 GPUs
-    assert worker_resources("no", 2, 1.0, MIXED) == (False, {"CPU": 1.0})
-    assert worker_resources("auto", 2, 1.0, CPU_ONLY) == (False, {"CPU": 1.0})
+    assert worker_resources("auto", 2, 0.5, nodes=MIXED) == (True, {"CPU": 0.5, "GPU": 1.0})
+    assert worker_resources("yes", 1, 0.5, nodes=MIXED) == (True, {"CPU": 0.5, "GPU": 1.0})
+    assert worker_resources("auto", 3, 0.5, nodes=MIXED) == (False, {"CPU": 0.5})  # 3 > 2 GPUs
+    assert worker_resources("no", 2, 1.0, nodes=MIXED) == (False, {"CPU": 1.0})
+    assert worker_resources("auto", 1, 1.0, nodes=CPU_ONLY) == (False, {"CPU": 1.0})
     # the GPU node has 1 CPU: 2 GPU workers of 1 CPU each would never start
-    with pytest.raises(ValueError, match=r"2 worker\(s\) x 1 CPU \+ 1 GPU do not fit .* 1 fit"):
-        worker_resources("auto", 2, 1.0, MIXED)
-    with pytest.raises(ValueError, match=r"3 worker\(s\) x 1 CPU do not fit"):
-        worker_resources("auto", 3, 1.0, CPU_ONLY)
+    with pytest.raises(ValueError, match=r"2 Ray Train worker\(s\) x 1 CPU \+ 1 GPU do not fit "
+                                         r".* What fits: cpus_per_worker=0.5 or 1 worker"):
+        worker_resources("auto", 2, 1.0, nodes=MIXED)
+    with pytest.raises(ValueError, match=r"3 Ray Train worker\(s\) x 1 CPU do not fit"):
+        worker_resources("auto", 3, 1.0, nodes=CPU_ONLY)
     with pytest.raises(ValueError, match="use_gpu=yes"):
-        worker_resources("yes", 1, 1.0, CPU_ONLY)
+        worker_resources("yes", 1, 1.0, nodes=CPU_ONLY)
+
+
+def test_train_workers_leave_room_for_the_data_reads():
+    """The issue's hang: 2 workers x 1 CPU on a 2-CPU node leave Ray Data's read tasks nothing."""
+    with pytest.raises(ResourceError, match=r"2 Ray Train worker\(s\) x 1 CPU do not leave 1 CPU "
+                                            r"free on any node .* What fits: cpus_per_worker=0.5 "
+                                            r"or 1 worker\(s\)$"):
+        worker_resources("auto", 2, 1.0, nodes=CPU_ONLY)
+    # auto: as many CPUs as leave one whole CPU free, up to 1
+    assert worker_resources("auto", 2, "auto", nodes=CPU_ONLY) == (False, {"CPU": 0.5})
+    assert worker_resources("auto", 1, "auto", nodes=CPU_ONLY) == (False, {"CPU": 1.0})
+    assert worker_resources("auto", 3, "auto", nodes=CPU_ONLY) == (False, {"CPU": 0.3})
+    four = [{"CPU": 4.0, "GPU": 0.0}]
+    assert worker_resources("auto", 2, "auto", 2.0, nodes=four) == (False, {"CPU": 1.0})
+    assert worker_resources("auto", 4, "auto", 2.0, nodes=four) == (False, {"CPU": 0.5})
+    # a GPU node with as many CPUs as GPUs: every worker would take {CPU: 1, GPU: 1}
+    gpu_node = [{"CPU": 2.0, "GPU": 2.0}]
+    assert worker_resources("auto", 2, "auto", nodes=gpu_node) == (True, {"CPU": 0.5, "GPU": 1.0})
+    with pytest.raises(ResourceError, match="do not leave 1 CPU free"):
+        worker_resources("auto", 2, 1.0, nodes=gpu_node)
+    # two 1-CPU nodes: Ray Train packs 2 x 0.5 on one node and leaves the other free
+    assert worker_resources("auto", 2, "auto", nodes=[{"CPU": 1.0, "GPU": 0.0}] * 2) == (
+        False, {"CPU": 0.5})
+    # more than 1 CPU asked: the hint names the most that fits
+    with pytest.raises(ResourceError, match="What fits: cpus_per_worker=3$"):
+        worker_resources("auto", 1, 4.0, nodes=[{"CPU": 4.0, "GPU": 1.0}])
+    # a Tune trial's driver beside the workers counts too
+    assert worker_resources("auto", 2, "auto", nodes=CPU_ONLY, beside_cpus=0.01) == (
+        False, {"CPU": 0.45})
+    # inside Ray Train, Ray Data is given whole CPUs only: a fraction is refused up front
+    with pytest.raises(ValueError, match="data_cpus must be a whole number"):
+        worker_resources("auto", 1, "auto", 0.5, nodes=CPU_ONLY)
 
 
 def test_sweep_trials_follow_the_rule():
@@ -172,7 +205,7 @@ try:
     nodes = node_resources()
     n, res = plan_actors(GenerateConfig(), nodes, 8)
     out["cpu_gen"] = [n, res, schedule(n, res)]
-    gpu, res = worker_resources("auto", 2, 1.0)
+    gpu, res = worker_resources("auto", 2, "auto")
     out["cpu_train"] = [gpu, res, schedule(2, train_shape(res))]
     out["cpu_sweep"] = trial_use_gpu(ScalingConfig(workers=2), ray.cluster_resources())
 finally:
@@ -202,7 +235,7 @@ def real() -> Iterator[dict]:
 @pytest.mark.ray
 def test_mixed_cluster_generation_actors_get_one_gpu_each_and_run(real):
     assert real["mixed_totals"]["GPU"] == 2.0 and real["mixed_totals"]["CPU"] == 3.0
-    assert real["mixed_nodes"] == MIXED
+    assert [{k: nd[k] for k in ("CPU", "GPU")} for nd in real["mixed_nodes"]] == MIXED
     n, res, placed = real["gen"]
     assert (n, res) == (2, {"num_cpus": 0.5, "num_gpus": 1})
     assert {node for node, _ in placed} == {real["gpu_node"]}
@@ -218,7 +251,8 @@ def test_mixed_cluster_train_workers_and_sweep_trials_get_gpus_and_run(real):
     assert gpu is True and request == {"cpu": 0.01} and gpus == 2.0 and concurrent == 1
     assert trial == "trial" and len(placed) == 2
     # 2 workers x 1 CPU on a 1-CPU GPU node: refused, not a job that waits forever
-    assert "do not fit" in real["train_1cpu"] and "1 fit" in real["train_1cpu"]
+    assert "do not fit" in real["train_1cpu"]
+    assert "What fits: cpus_per_worker=0.5 or 1 worker(s)" in real["train_1cpu"]
 
 
 @pytest.mark.ray
@@ -227,5 +261,5 @@ def test_cpu_only_cluster_users_ask_for_no_gpu_and_run(real):
     assert n >= 1 and "num_gpus" not in res and len(placed) == n
     assert all(gpus == [] for _, gpus in placed)
     gpu, res, placed = real["cpu_train"]
-    assert gpu is False and res == {"CPU": 1.0} and len(placed) == 2
+    assert gpu is False and res == {"CPU": 0.5} and len(placed) == 2
     assert real["cpu_sweep"] is False

@@ -191,3 +191,78 @@ def test_sigterm_stops_the_depth_job_and_ends_its_run_killed(shards, tmp_path):
     kept = checkpoint_steps(out / "checkpoints", "meta.json")
     assert kept and max(kept) < 500
     print(f"\ndepth SIGTERM: rc {proc.returncode}; checkpoints {kept}; staging left {staging(out)}")
+
+
+def _train_worker_pids() -> set[int]:
+    """Processes of Ray Train workers on this machine (their title names the actor class)."""
+    import psutil
+
+    pids = set()
+    for p in psutil.process_iter(["cmdline"]):
+        if any("RayTrainWorker" in part for part in (p.info["cmdline"] or [])):
+            pids.add(p.pid)
+    return pids
+
+
+def registered(root: Path) -> list[int]:
+    """Steps of the checkpoints Ray Train's controller has registered for the run in ``root``."""
+    try:
+        snap = json.loads((root / "checkpoint_manager_snapshot.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return sorted(int(c["metrics"]["global_step"]) for c in snap.get("checkpoint_results", []))
+
+
+@pytest.mark.ray
+def test_a_sigkilled_ray_train_worker_restarts_the_group_from_the_last_checkpoint(
+        shards, tmp_path, ray_cluster, mlflow_uri):
+    """``scaling.max_failures`` (Ray Train's ``FailureConfig``): one worker of a real 2-worker
+    ``TorchTrainer`` is SIGKILLed after the first checkpoint; the group restarts on new worker
+    processes, resumes from that checkpoint and finishes, in the same MLflow run."""
+    import threading
+
+    import mlflow
+
+    from dms_ray.config import load_config
+    from dms_ray.depth.config import DepthConfig
+    from dms_ray.distributed.train_depth import train_depth
+
+    steps = 40
+    out = (tmp_path / "out").resolve()
+    cfg = load_config(DepthConfig, REPO / "conf" / "depth" / "debug.yaml", [
+        f"data.path={shards}", f"output={out}", f"tracking.tracking_uri={mlflow_uri}",
+        "scaling.workers=2", "scaling.max_failures=1", f"train.max_steps={steps}",
+        "train.batch_size=1", "train.checkpoint_every=2", "train.eval_every=0",
+        "train.keep_last=20", "train.num_threads=1", "augment.prob=0.0"])
+    root = out / "ray" / cfg.name
+    before = _train_worker_pids()
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.update(train_depth(cfg)), daemon=True)
+    thread.start()
+    # Ray Train restarts from the last checkpoint its controller has registered (listed in
+    # checkpoint_manager_snapshot.json); one still being reported when its worker dies is lost
+    wait_for(lambda: registered(root), 300, "a registered Ray Train checkpoint")
+    first = _train_worker_pids() - before
+    killed_at = registered(root)
+    assert len(first) == 2 and max(killed_at) < steps  # work remained
+    victim = max(first)
+    os.kill(victim, signal.SIGKILL)
+    replacements: set[int] = set()
+
+    def replaced() -> bool:
+        replacements.update(_train_worker_pids() - before - first)
+        return len(replacements) >= 2 or not thread.is_alive()
+
+    wait_for(replaced, 300, "replacement Ray Train workers")
+    thread.join(timeout=600)
+    assert not thread.is_alive() and result, "training did not finish after the restart"
+    assert len(replacements) == 2 and not replacements & first  # a new group ran
+    assert result["global_step"] == steps
+    assert min(killed_at) <= result["start_step"] <= max(killed_at)  # resumed, not from step 0
+    client = mlflow.MlflowClient(mlflow_uri)
+    runs = mlflow_runs(mlflow_uri)
+    assert [(r.info.run_id, r.info.status) for r in runs] == [(result["mlflow_run_id"], "FINISHED")]
+    logged = [m.step for m in client.get_metric_history(result["mlflow_run_id"], "loss")]
+    assert max(logged) == steps and min(logged) <= min(killed_at)  # both attempts, one run
+    print(f"\nkilled worker {victim} at checkpoints {killed_at}; replacements {sorted(replacements)}; "
+          f"resumed at step {result['start_step']}; finished at {result['global_step']}")

@@ -131,29 +131,32 @@ def test_dataset_folder_input_records_a_zero_byte_file(ray_cluster, tmp_path, sm
     assert sorted(read_table(out / "views")["view"].to_pylist()) == ["c", "c"]
 
 
-# Pixel hashes of a small run of the bundled generator (3 samples of the bundled sample set,
-# ll / c / rr, 3 DDIM steps, seed 0): a refactor of the job must not change a single pixel.
-PINNED = {
-    "synthetic/0/000009|c": "6b875d8c7e17c286", "synthetic/0/000009|ll": "c8a7e04062c986a9",
-    "synthetic/0/000009|rr": "1c2dafa123798631", "synthetic/0/000019|c": "d8ea77988b4e0b2d",
-    "synthetic/0/000019|ll": "3841a2776e6762a7", "synthetic/0/000019|rr": "2c68ea3842c22b2b",
-    "synthetic/0/000029|c": "d4eaa33da20e74c2", "synthetic/0/000029|ll": "32570dfe019bda69",
-    "synthetic/0/000029|rr": "7d7426e1ee6c2182",
-}
-
-
 def test_bundled_generator_output_is_pinned(ray_cluster, tmp_path):
-    import hashlib
+    """A refactor of the job must not move its pixels: the views of a small run of the bundled
+    generator stay within ``reference_views.TOLERANCE`` of the stored references (a tolerance,
+    not a hash: the last float bits differ between processors)."""
+    from reference_views import (
+        REFERENCE_RUN,
+        assert_matches_references,
+        load_references,
+        save_references,
+        updating,
+    )
 
     from dms_ray.data.codec import decode_png
 
+    run = REFERENCE_RUN
     cfg = load_config(GenerateConfig, None, [
-        "input=default", f"output={tmp_path / 'out'}", "views=ll,c,rr", "steps=3", "scheduler=ddim",
-        "limit=3", "pictures=0", "batch_size=2", "tracking.enabled=no"])
+        f"input={run['input']}", f"output={tmp_path / 'out'}", f"views={','.join(run['views'])}",
+        f"steps={run['steps']}", f"scheduler={run['scheduler']}", f"seed={run['seed']}",
+        f"limit={run['limit']}", "pictures=0", "batch_size=2", "tracking.enabled=no"])
     run_generate(cfg, progress=False)
-    got = {f"{r['sample_id']}|{r['view']}": hashlib.sha256(decode_png(r["image"]).tobytes()).hexdigest()[:16]
+    got = {f"{r['sample_id']}|{r['view']}": decode_png(r["image"])
            for r in read_table(tmp_path / "out" / "views").to_pylist()}
-    assert got == PINNED
+    if updating():
+        save_references(got, "tests/test_generate.py::test_bundled_generator_output_is_pinned")
+        pytest.skip("references regenerated")
+    assert_matches_references(got, load_references())
 
 
 @pytest.fixture

@@ -432,8 +432,7 @@ def test_torchtrainer_trials_report_through_tune(tmp_path, ray_cluster, mlflow_u
     import mlflow
 
     cfg = debug_cfg(tmp_path, "space.backbone=[stereonet]", "space.views=[[r, c]]",
-                    "data.synthetic.num=8", "depth.scaling.workers=2",
-                    "depth.scaling.cpus_per_worker=0.5", "resources.reserve_cpus=0.5",
+                    "data.synthetic.num=8", "depth.scaling.workers=2", "resources.reserve_cpus=0.5",
                     "depth.train.max_steps=4", "depth.train.eval_every=2")
     result = run_sweep(with_uri(cfg, mlflow_uri), compare=False)
     assert [t.status for t in result.trials] == ["finished"]

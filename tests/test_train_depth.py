@@ -305,6 +305,15 @@ def test_ray_train_two_workers_and_resume(shards, tmp_path, ray_cluster, mlflow_
     assert not list(out.rglob(".staging-*"))  # staged in the output, removed once Ray copied them
 
 
+@pytest.mark.ray
+def test_two_workers_that_take_every_cpu_are_refused_with_what_fits(shards, tmp_path, ray_cluster):
+    from dms_ray.distributed.cluster import ResourceError
+
+    cfg = tiny_cfg(shards, tmp_path / "out", **{"scaling.workers": 2, "scaling.cpus_per_worker": 1.0})
+    with pytest.raises(ResourceError, match=r"What fits: cpus_per_worker=0.5 or 1 worker"):
+        train_depth(cfg)
+
+
 def test_every_shipped_config_loads():
     names = sorted(p.name for p in CONF.glob("*.yaml"))
     assert {"base.yaml", "debug.yaml", "synthetic_tiny.yaml", "kitti_pasmnet.yaml",

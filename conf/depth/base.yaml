@@ -48,7 +48,10 @@ eval:
 scaling:
   workers: 1
   use_gpu: auto
-  cpus_per_worker: 1
+  # auto: up to 1 CPU per worker, less where data_cpus would not stay free for Ray Data
+  cpus_per_worker: auto
+  data_cpus: 1          # whole CPUs kept free on one node for Ray Data
+  max_failures: 2      # a lost worker restarts the group from the last checkpoint
 tracking:
   enabled: true
   experiment: dms-depth

@@ -19,7 +19,10 @@ train:
   num_threads: 2
 scaling:
   num_workers: 1
-  cpus_per_worker: 1
+  # auto: up to 1 CPU per worker, less where data_cpus would not stay free for the reads
+  cpus_per_worker: auto
+  data_cpus: 1          # whole CPUs kept free on one node for Ray Data
+  max_failures: 2      # a lost worker restarts the group from the last checkpoint
 checkpoint:
   every_steps: 250
   keep: 3

@@ -36,7 +36,13 @@ import ray
 from dms_ray.config import dump_yaml
 from dms_ray.data.inputs import bundled_sample_shards, detect_dataset, list_shard_input
 from dms_ray.data.shards import atomic_write_bytes, remove_stale_temp_files
-from dms_ray.distributed.cluster import use_gpus
+from dms_ray.distributed.cluster import (
+    ResourceError,
+    describe_nodes,
+    leaves_room_for_data,
+    node_resources,
+    use_gpus,
+)
 from dms_ray.generator.outputs import Summary, remove_duplicate_views, stage_seconds, write_errors
 from dms_ray.generator.plan import (
     GenerateConfig,
@@ -51,36 +57,6 @@ from dms_ray.generator.plan import (
 from dms_ray.generator.stages import PrepareUnits, ViewWriter
 
 log = logging.getLogger(__name__)
-
-
-class ResourceError(ValueError):
-    """The requested actors do not fit the cluster (the job would wait forever)."""
-
-
-def alive_nodes() -> list[dict[str, float]]:
-    """CPU / GPU totals and memory (bytes, Ray's ``memory`` resource) of each alive node."""
-    return [{"CPU": float(n["Resources"].get("CPU", 0)), "GPU": float(n["Resources"].get("GPU", 0)),
-             "memory": float(n["Resources"].get("memory", 0))}
-            for n in ray.nodes() if n.get("Alive")]
-
-
-def _place(nodes: list[dict[str, float]], n: int, cpus: float, gpus: float, spread: bool
-           ) -> list[float] | None:
-    """Free CPU per node after placing ``n`` actors (packed: first fit; spread: round robin),
-    or None when they do not fit."""
-    free = [[nd["CPU"], nd["GPU"]] for nd in nodes]
-    start = 0
-    for _ in range(n):
-        order = list(range(start, len(free))) + list(range(start)) if spread else range(len(free))
-        for i in order:
-            if free[i][0] >= cpus - 1e-9 and free[i][1] >= gpus - 1e-9:
-                free[i][0] -= cpus
-                free[i][1] -= gpus
-                start = (i + 1) % len(free)
-                break
-        else:
-            return None
-    return [f[0] for f in free]
 
 
 def cpu_actors_per_node(free_cpus: float, units_per_node: int, memory: float = 0.0,
@@ -132,20 +108,14 @@ def plan_actors(cfg: GenerateConfig, nodes: list[dict[str, float]], units: int,
     if total_gpu and not gpu:
         raise ResourceError(f"actors={n} asks for one GPU each; the cluster has {total_gpu} GPU(s): "
                             f"use actors={total_gpu} (or actors=auto)")
-    for spread in (False, True):
-        free = _place(nodes, n, c, gpu, spread)
-        if free is None or max(free, default=0.0) < d - 1e-9:
-            fits = [k for k in range(n, 0, -1)
-                    if all((f := _place(nodes, k, c, gpu, s)) is not None and max(f) >= d - 1e-9
-                           for s in (False, True))]
-            biggest = max(nd["CPU"] for nd in nodes) if nodes else 0.0
-            hint = f"actors={fits[0]}" if fits else f"cpus_per_actor <= {max(0.0, biggest - d):g}"
-            have = ", ".join(f"{nd['CPU']:g} CPU" + (f" + {nd['GPU']:g} GPU" if nd["GPU"] else "")
-                             for nd in nodes)
-            raise ResourceError(
-                f"{n} actor(s) x {c:g} CPU{' + 1 GPU' if gpu else ''} do not leave {d:g} CPU for the "
-                f"decode tasks on any node (nodes: {have}); the job would wait forever. "
-                f"What fits: {hint} (or a smaller decode_cpus)")
+    if not leaves_room_for_data(nodes, n, c, gpu, d):  # the rule of dms_ray.distributed.cluster
+        fits = [k for k in range(n, 0, -1) if leaves_room_for_data(nodes, k, c, gpu, d)]
+        biggest = max(nd["CPU"] for nd in nodes) if nodes else 0.0
+        hint = f"actors={fits[0]}" if fits else f"cpus_per_actor <= {max(0.0, biggest - d):g}"
+        raise ResourceError(
+            f"{n} actor(s) x {c:g} CPU{' + 1 GPU' if gpu else ''} do not leave {d:g} CPU for the "
+            f"decode tasks on any node (nodes: {describe_nodes(nodes)}); the job would wait "
+            f"forever. What fits: {hint} (or a smaller decode_cpus)")
     res = {"num_cpus": c, **({"num_gpus": 1} if gpu else {})}
     return n, res
 
@@ -248,7 +218,7 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
     aborted = ""
     stages: dict[str, float] = {}
     if units:
-        n_actors, res = plan_actors(cfg, alive_nodes(), len(units), model_bytes(cfg.model))
+        n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model))
         threads = actor_threads(cfg, res, pinned_threads())
         log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
         picture_ids = frozenset(list(plan.todo)[: cfg.pictures])

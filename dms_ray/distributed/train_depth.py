@@ -32,7 +32,7 @@ from dms_ray.depth.checkpoints import META_FILE, checkpoint_roots, checkpoint_st
 from dms_ray.depth.config import DepthConfig
 from dms_ray.depth.data import Example, Rows, endless_batches, fill_rows, val_examples, warn_small
 from dms_ray.depth.loop import finish, fit, read_result, start_job
-from dms_ray.distributed.cluster import worker_resources
+from dms_ray.distributed.cluster import ResourceError, worker_resources
 
 log = logging.getLogger(__name__)
 
@@ -135,15 +135,17 @@ def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[st
     """
     import ray
     import ray.data
-    from ray.train import CheckpointConfig, RunConfig
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig
     from ray.train import ScalingConfig as RayScaling
     from ray.train.torch import TorchTrainer
 
     cfg, train, _ = start_job(cfg, cfg.scaling.workers)
     if not ray.is_initialized():
         ray.init()
+    # the resource rule (dms_ray.distributed.cluster): the workers leave data_cpus free for
+    # the Ray Data tasks that feed them
     gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.workers,
-                                      cfg.scaling.cpus_per_worker)
+                                      cfg.scaling.cpus_per_worker, cfg.scaling.data_cpus)
     trainer = TorchTrainer(
         ray_worker_loop,
         train_loop_config={"cfg": to_dict(cfg)},
@@ -153,12 +155,15 @@ def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[st
             name=cfg.name,
             storage_path=str(Path(cfg.output) / "ray"),  # absolute (Ray Train needs it)
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.train.keep_last),
+            failure_config=FailureConfig(max_failures=cfg.scaling.max_failures),
             callbacks=callbacks,
         ),
         datasets={"train": ray.data.from_arrow(train)},
     )
-    log.info("TorchTrainer: %d worker(s), GPU %s, global batch %d", cfg.scaling.workers, gpu,
-             cfg.train.batch_size * cfg.scaling.workers)
+    log.info("TorchTrainer: %d worker(s) x %s, %g CPU kept for Ray Data, global batch %d, up "
+             "to %d restart(s) from the last checkpoint", cfg.scaling.workers, resources,
+             cfg.scaling.data_cpus, cfg.train.batch_size * cfg.scaling.workers,
+             cfg.scaling.max_failures)
     try:
         result = trainer.fit()
     except KeyboardInterrupt:  # SIGINT, or SIGTERM via tracking.stop_signals: workers go too
@@ -170,4 +175,4 @@ def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[st
     return finish(cfg, merged, ckpt)
 
 
-__all__ = ["RayContext", "end_killed_run", "ray_batches", "ray_worker_loop", "train_depth"]
+__all__ = ["RayContext", "ResourceError", "end_killed_run", "ray_batches", "ray_worker_loop", "train_depth"]

@@ -136,29 +136,34 @@ def run_ray(cfg: GeneratorJobConfig) -> dict[str, Any]:
     """Train with a ``TorchTrainer`` (``backend: ray``); returns the last metrics + ``checkpoint``."""
     import ray
     import ray.data
-    from ray.train import CheckpointConfig, DataConfig, RunConfig, ScalingConfig
+    from ray.data.expressions import col
+    from ray.train import CheckpointConfig, DataConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
     cfg = prepare(cfg)
     if not ray.is_initialized():
         ray.init()
     ray.data.DataContext.get_current().enable_progress_bars = False
+    # the resource rule (dms_ray.distributed.cluster): the workers leave data_cpus whole CPUs
+    # free on one node for the read tasks (1 CPU each, Ray Data's default)
+    gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.num_workers,
+                                      cfg.scaling.cpus_per_worker, cfg.scaling.data_cpus)
     files = [str(f) for f in shard_files(cfg.data.shards)]
     split_col = "split"
     train_ds = (ray.data.read_parquet(files).select_columns(["left", "right", split_col])
-                .filter(expr=f"{split_col} == {cfg.data.train_split!r}"))
-    val_ds = ray.data.read_parquet(files).filter(expr=f"{split_col} == {cfg.data.val_split!r}")
-    gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.num_workers,
-                                      cfg.scaling.cpus_per_worker)
+                .filter(expr=col(split_col) == cfg.data.train_split))
+    val_ds = ray.data.read_parquet(files).filter(expr=col(split_col) == cfg.data.val_split)
     scaling = ScalingConfig(num_workers=cfg.scaling.num_workers, use_gpu=gpu,
                             resources_per_worker=resources)
     run_config = RunConfig(
         name=cfg.name,
         storage_path=str(Path(cfg.output) / "ray"),
         checkpoint_config=CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
+        failure_config=FailureConfig(max_failures=cfg.scaling.max_failures),
     )
-    log.info("TorchTrainer: %d worker(s), GPU %s, global batch %d", cfg.scaling.num_workers,
-             gpu, cfg.global_batch)
+    log.info("TorchTrainer: %d worker(s) x %s, %g CPU kept for the data reads, global batch "
+             "%d, up to %d restart(s) from the last checkpoint", cfg.scaling.num_workers,
+             resources, cfg.scaling.data_cpus, cfg.global_batch, cfg.scaling.max_failures)
     trainer = TorchTrainer(
         ray_worker_loop,
         train_loop_config={"cfg": to_dict(cfg)},

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
+from dms_ray.distributed.cluster import check_scaling
 from dms_ray.tracking import TrackingConfig
 
 # ``model.pretrained`` values that build a fresh model instead of loading a folder
@@ -72,9 +73,19 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ScalingConfig:
+    """Ray Train workers. ``cpus_per_worker`` auto: up to 1 CPU each, less where the workers
+    would leave no ``data_cpus`` free on any node for the Ray Data tasks that read the shards
+    (dms_ray.distributed.cluster). ``max_failures``: times a lost worker restarts the group
+    from the last checkpoint (Ray Train's ``FailureConfig``) before the run fails."""
+
     num_workers: int = 1
     use_gpu: Literal["auto", "yes", "no"] = "auto"  # auto: GPUs only if the cluster has them
-    cpus_per_worker: float = 1.0
+    cpus_per_worker: Literal["auto"] | float = "auto"
+    data_cpus: float = 1.0  # whole CPUs kept free on one node for the Ray Data read tasks
+    max_failures: int = 2
+
+    def __post_init__(self) -> None:
+        check_scaling(self.cpus_per_worker, self.data_cpus, self.max_failures)
 
 
 @dataclass(frozen=True)

@@ -188,10 +188,14 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
         from dms_ray.distributed.cluster import worker_resources
 
         try:
-            worker_resources(base.scaling.use_gpu, base.scaling.workers,
-                             base.scaling.cpus_per_worker)
+            # the trial's own driver (resources.driver_cpus) sits beside its workers too
+            _, per_worker = worker_resources(
+                base.scaling.use_gpu, base.scaling.workers, base.scaling.cpus_per_worker,
+                base.scaling.data_cpus, beside_cpus=cfg.resources.driver_cpus)
         except ValueError as exc:
             raise SweepError(f"scaling per trial: {exc}") from exc
+        # every trial's trainer asks for what was checked here (auto resolved once)
+        base = replace(base, **{"scaling.cpus_per_worker": per_worker["CPU"]})
     request, trial_cpus, trial_gpus = trial_footprint(mode, cfg.resources, base.scaling, gpu)
     concurrent = max_concurrent(cluster, trial_cpus, trial_gpus, cfg.resources.reserve_cpus,
                                 cfg.resources.max_concurrent)
