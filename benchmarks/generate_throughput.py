@@ -34,9 +34,9 @@ from report import update_section  # noqa: E402
 from dms_ray.config import load_config  # noqa: E402
 from dms_ray.data.sample import held_out_synthetic  # noqa: E402
 from dms_ray.data.shards import SYNTHETIC_VIEW_COLUMNS, write_stereo_shards  # noqa: E402
+from dms_ray.generate.outputs import Summary  # noqa: E402
+from dms_ray.generate.plan import GenerateConfig  # noqa: E402
 from dms_ray.generator.model import load  # noqa: E402
-from dms_ray.generator.outputs import Summary  # noqa: E402
-from dms_ray.generator.plan import GenerateConfig  # noqa: E402
 from dms_ray.generator.sampler import DMSGenerator, StereoInput  # noqa: E402
 from dms_ray.views import parse_views  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Our SGM (dms_ray.depth.sgm) next to OpenCV StereoSGBM on the half-resolution Middlebury pair.
+"""Our SGM (dms_ray.baselines.sgm) next to OpenCV StereoSGBM on the half-resolution Middlebury pair.
 
 The pair is scikit-image's ``stereo_motorcycle`` (Middlebury 2014 Motorcycle, 500×741, left GT
 with +inf = no GT, L(x) ↔ R(x − d)), downsampled ×2 (images INTER_AREA, GT subsampled and
@@ -33,9 +33,9 @@ import cv2
 import numpy as np
 import torch
 
-from dms_ray.baselines import opencv_sgbm
+from dms_ray.baselines.sgm import fill_holes_rowwise
+from dms_ray.baselines.warp import opencv_sgbm
 from dms_ray.depth.metrics import stereo_metrics
-from dms_ray.depth.sgm import fill_holes_rowwise
 
 
 def half_resolution_middlebury() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -101,8 +101,8 @@ def main() -> None:
         os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="numba-cold-")
     if args.threads:
         torch.set_num_threads(args.threads)
-    from dms_ray.depth.sgm import sgm  # after NUMBA_CACHE_DIR is set
-    from dms_ray.depth.sgm_kernels import HAVE_NUMBA
+    from dms_ray.baselines.sgm import sgm  # after NUMBA_CACHE_DIR is set
+    from dms_ray.baselines.sgm_kernels import HAVE_NUMBA
 
     left, right, gt = half_resolution_middlebury()
     md = args.max_disp

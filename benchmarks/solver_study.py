@@ -49,7 +49,7 @@ import torch
 
 from dms_ray.data.sample import held_out_synthetic
 from dms_ray.data.shards import StereoSample
-from dms_ray.generator.evaluation import ground_truth, psnr
+from dms_ray.generator.evaluation import ground_truth_image, psnr
 from dms_ray.generator.model import load
 from dms_ray.generator.sampler import DMSGenerator, StereoInput
 from dms_ray.views import STANDARD
@@ -95,7 +95,7 @@ def measure(gen: DMSGenerator, scenes: Sequence[StereoSample], views: Sequence[s
             settings: Sequence[tuple[str, int]], reference_steps: int, seed: int = 0
             ) -> list[Row]:
     """One :class:`Row` per setting; the ODE reference is DDIM at ``reference_steps``."""
-    gts = [{v: ground_truth(s, STANDARD[v]) for v in views} for s in scenes]
+    gts = [{v: ground_truth_image(s, STANDARD[v]) for v in views} for s in scenes]
     missing = [v for v in views if gts[0][v] is None]
     if missing:
         raise ValueError(f"views {missing} have no ground truth on the synthetic scenes")

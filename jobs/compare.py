@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag, config_from_args, job_parser
-from dms_ray.compare import CompareConfig, write_comparison
+from dms_ray.sweep.compare import CompareConfig, write_comparison
 
 FLAGS = (Flag("experiment", "MLflow experiment of the sweep"), TRACKING_URI,
          Flag("parent", "parent run id (default: the newest sweep parent; 'all' = every run)"),

@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 
 from dms_ray.cli import NO_TRACKING, OUTPUT, TRACKING_URI, Flag, config_from_args, job_parser
-from dms_ray.eval_views import EvalViewsConfig, run_eval_views
+from dms_ray.generator.evaluation import EvalViewsConfig, run_eval_views
 
 FLAGS = (Flag("data", "stereo shards the views were generated from"),
          Flag("views", "generated-view folder (OUTPUT/views of generate.py)"),

@@ -11,7 +11,7 @@ import sys
 from dms_ray.cli import config_from_args, fail, job_parser
 from dms_ray.data.shards import ShardError
 from dms_ray.distributed.generate import ResourceError, run_generate
-from dms_ray.generator.plan import FLAGS, GenerateConfig
+from dms_ray.generate.plan import FLAGS, GenerateConfig
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,7 @@ import pytest
 
 from dms_ray.distributed.cluster import ResourceError, use_gpus, worker_resources
 from dms_ray.distributed.generate import plan_actors
-from dms_ray.generator.plan import GenerateConfig
+from dms_ray.generate.plan import GenerateConfig
 
 REPO = Path(__file__).resolve().parent.parent
 MIXED = [{"CPU": 1.0, "GPU": 2.0}, {"CPU": 2.0, "GPU": 0.0}]
@@ -143,7 +143,7 @@ from ray.cluster_utils import Cluster
 from dms_ray.depth.config import ScalingConfig
 from dms_ray.distributed.cluster import cluster_resources, node_resources, worker_resources
 from dms_ray.distributed.generate import plan_actors
-from dms_ray.generator.plan import GenerateConfig
+from dms_ray.generate.plan import GenerateConfig
 from dms_ray.sweep import ResourcesConfig, max_concurrent, trial_footprint, trial_use_gpu
 
 TIMEOUT = 60  # a request the cluster cannot serve would wait forever: fail instead

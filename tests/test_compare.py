@@ -3,7 +3,7 @@ from __future__ import annotations
 import mlflow
 
 from dms_ray import tracking
-from dms_ray.compare import aggregate, runs_table, to_csv, to_markdown
+from dms_ray.sweep.compare import aggregate, runs_table, to_csv, to_markdown
 
 
 def _log(label, backbone, epe_all, seed, experiment="abl"):

@@ -4,7 +4,7 @@ import numpy as np
 
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.data.synthetic_set import to_stereo_sample
-from dms_ray.eval_views import ground_truth_image, score_views, to_markdown, warp_error
+from dms_ray.generator.evaluation import ground_truth_image, score_views, to_markdown, warp_error
 from dms_ray.views import STANDARD, parse_views
 
 

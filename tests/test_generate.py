@@ -14,7 +14,7 @@ from dms_ray.data.shards import STEREO_SCHEMA, encode_sample, read_table
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.data.synthetic_set import to_stereo_sample
 from dms_ray.distributed.generate import run_generate
-from dms_ray.generator.plan import GenerateConfig
+from dms_ray.generate.plan import GenerateConfig
 
 pytestmark = pytest.mark.ray
 

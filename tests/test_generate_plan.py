@@ -9,8 +9,8 @@ import pytest
 from dms_ray.config import load_config
 from dms_ray.data.shards import read_table
 from dms_ray.distributed.generate import ResourceError, actor_threads, plan_actors
-from dms_ray.generator.outputs import part_name, remove_duplicate_views, views_on_disk, write_part
-from dms_ray.generator.plan import GenerateConfig, work_units
+from dms_ray.generate.outputs import part_name, remove_duplicate_views, views_on_disk, write_part
+from dms_ray.generate.plan import GenerateConfig, work_units
 
 
 def cfg(**kw) -> GenerateConfig:
@@ -137,7 +137,7 @@ def test_duplicates_left_by_an_older_run_are_removed_once(tmp_path):
 def test_reduced_precision_or_tiled_vae_views_are_another_recipe(tmp_path):
     """A resumed run in bf16 (or with a tiled VAE) must not count fp32 views as done, nor mix
     them in; channels-last and compile only reorder float operations and keep the key."""
-    from dms_ray.generator.plan import params_key, plan_work, view_keys
+    from dms_ray.generate.plan import params_key, plan_work, view_keys
 
     base = cfg(input="x", output="y", views="[ll]")
     keys = view_keys(base, "g")

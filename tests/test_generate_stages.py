@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from dms_ray.config import load_config
-from dms_ray.data.inputs import list_shard_input
 from dms_ray.data.shards import SYNTHETIC_VIEW_COLUMNS, read_table, write_stereo_shards
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.data.synthetic_set import to_stereo_sample
-from dms_ray.generator.outputs import TIMING_FIELDS, stage_seconds
-from dms_ray.generator.plan import GenerateConfig, work_units
-from dms_ray.generator.stages import ACTOR_FIELDS, STATUS_SCHEMA, PrepareUnits, ViewWriter
+from dms_ray.generate.inputs import list_shard_input
+from dms_ray.generate.outputs import TIMING_FIELDS, stage_seconds
+from dms_ray.generate.plan import GenerateConfig, work_units
+from dms_ray.generate.stages import ACTOR_FIELDS, STATUS_SCHEMA, PrepareUnits, ViewWriter
 
 
 @pytest.fixture(scope="module")

@@ -253,8 +253,8 @@ def test_depth_init_from_on_ray_train_workers(pretrained_depth, depth_shards, tm
 
 def test_paper_configs_load_with_the_published_settings():
     from dms_ray.depth.config import DepthConfig
+    from dms_ray.generate.plan import GenerateConfig
     from dms_ray.generator.config import GeneratorJobConfig
-    from dms_ray.generator.plan import GenerateConfig
 
     for path in sorted((CONF / "generate").glob("*.yaml")):
         load_config(GenerateConfig, path)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dms_ray.baselines import fill_from_background, forward_warp, sgm_disparities, splat
+from dms_ray.baselines.warp import fill_from_background, forward_warp, sgm_disparities, splat
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.data.synthetic_render import disparity_in_view
 from dms_ray.reproduce import (
@@ -204,7 +204,7 @@ def test_source_visibility_from_the_left_is_masks_for():
 def test_holes_of_a_moved_view_are_where_a_shift_cannot_copy():
     """Hard-edged scene, integer disparities: target pixels the source sees are exactly the
     ones the exact-disparity splat fills with the right surface; the holes are the rest."""
-    from dms_ray.baselines import splat
+    from dms_ray.baselines.warp import splat
 
     cfg = SceneConfig(height=32, width=64, antialias=False, disp_quantum_px=1.0,
                       num_shapes=(2, 4))

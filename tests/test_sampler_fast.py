@@ -19,9 +19,9 @@ from diffusers import AutoencoderKL, UNet2DConditionModel
 
 from dms_ray.cli import config_from_args, job_parser
 from dms_ray.config import ConfigError, load_config
+from dms_ray.generate.plan import FLAGS, GenerateConfig
 from dms_ray.generator.fast import SamplerOptions, attention_processors, uses_sdpa
 from dms_ray.generator.model import ASSETS
-from dms_ray.generator.plan import FLAGS, GenerateConfig
 from dms_ray.generator.sampler import DMSGenerator, _Item
 from dms_ray.generator.tiling import blend_along, tile_starts, tiled_decode, tiled_encode
 from dms_ray.generator.tiny import build_tiny

@@ -6,11 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dms_ray.data.synthetic import SceneConfig, masks_for, render_scene
-from dms_ray.data.synthetic_set import split_for_index
-from dms_ray.depth.metrics import stereo_metrics
-from dms_ray.depth.sgm import fill_holes_rowwise, sgm
-from dms_ray.depth.sgm_cost import (
+from dms_ray.baselines.sgm import fill_holes_rowwise, sgm
+from dms_ray.baselines.sgm_cost import (
     SGMInputError,
     census_transform,
     matching_cost_volume,
@@ -19,6 +16,9 @@ from dms_ray.depth.sgm_cost import (
     visibility_from_disparity,
     visible_mean_cost,
 )
+from dms_ray.data.synthetic import SceneConfig, masks_for, render_scene
+from dms_ray.data.synthetic_set import split_for_index
+from dms_ray.depth.metrics import stereo_metrics
 
 D0, D1 = 4, 12  # background and foreground-box disparities (px)
 BOX = (8, 32, 40, 70)  # y0, y1, x0, x1 of the box in the left image
@@ -277,8 +277,8 @@ def test_compiled_kernels_equal_torch_scans(scene: LayeredScene, kwargs: dict) -
 
 
 def test_compiled_aggregation_and_census_equal_torch() -> None:
-    kernels = pytest.importorskip("dms_ray.depth.sgm_kernels")
-    from dms_ray.depth.sgm import _adaptive_p2, aggregate_costs
+    kernels = pytest.importorskip("dms_ray.baselines.sgm_kernels")
+    from dms_ray.baselines.sgm import _adaptive_p2, aggregate_costs
 
     rng = np.random.default_rng(3)
     h, w, d = 11, 17, 9

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from dms_ray.data.sample import held_out_synthetic
-from dms_ray.generator.model import SCHEDULER_KINDS, load, scheduler_from_config
-from dms_ray.generator.sampler import SCHEDULERS, DMSGenerator, StereoInput
+from dms_ray.generator.model import load
+from dms_ray.generator.sampler import DMSGenerator, StereoInput
+from dms_ray.generator.schedulers import SCHEDULER_KINDS, scheduler_from_config
 from dms_ray.generator.tiny import tiny_scheduler_config
 from dms_ray.views import STANDARD
 
@@ -37,9 +38,9 @@ def pair():
 
 
 def test_every_kind_is_offered_by_sampler_and_job():
-    from dms_ray.generator.plan import FLAGS, GenerateConfig
+    from dms_ray.generate.plan import FLAGS, GenerateConfig
 
-    assert set(SCHEDULERS) == set(SCHEDULER_KINDS) == {"ddpm", "ddim", "dpmpp", "unipc"}
+    assert set(SCHEDULER_KINDS) == {"ddpm", "ddim", "dpmpp", "unipc"}
     for kind in SCHEDULER_KINDS:
         assert GenerateConfig(scheduler=kind).scheduler == kind
     help_text = next(f.help for f in FLAGS if f.key == "scheduler")
@@ -79,8 +80,7 @@ def _gaussian_ode_error(kind: str, steps: int, prediction_type: str) -> float:
     is constant along the flow, so ``x_0 = mu + s * z``."""
     mu, sd = 0.3, 0.5
     cfg = {**tiny_scheduler_config(), "prediction_type": prediction_type, "clip_sample": False}
-    sched = scheduler_from_config(cfg, kind, **({"timestep_spacing": "trailing"}
-                                                if kind == "ddim" else {}))
+    sched = scheduler_from_config(cfg, kind)
     sched.set_timesteps(steps)
     ac = sched.alphas_cumprod.double()
     x = torch.randn(1, 4, 8, 8, generator=torch.Generator().manual_seed(1), dtype=torch.float64)

@@ -92,7 +92,7 @@ def test_small_sources_are_padded_to_the_latent_multiple(bundled):
 
 
 def test_generate_config_names_the_far_views():
-    from dms_ray.generator.plan import GenerateConfig, params_key
+    from dms_ray.generate.plan import GenerateConfig, params_key
 
     cfg = load_config(GenerateConfig, None, ['views=["ll*", "rr*", "l+x2", "r-x4"]'])
     assert list(cfg.specs) == ["ll_star", "rr_star", "c", "rl_x4"]
@@ -219,7 +219,7 @@ def test_rescale_rows_match_the_supplementary_table():
 
 
 def test_sweep_x_rows_parse_and_sort_x_half_first():
-    from dms_ray.compare import aggregate
+    from dms_ray.sweep.compare import aggregate
     from dms_ray.sweep.config import SpaceConfig, SweepError
     from dms_ray.sweep.space import variants
     from dms_ray.sweep.views import needed_views

@@ -42,7 +42,6 @@ log = logging.getLogger(__name__)
 ERRORS_FILE = "errors.csv"
 DROPPED_FILE = "dropped.csv"
 SUMMARY_FILE = "summary.json"
-RULES = ("kitti_exclusion", "max_occlusion")
 
 
 @dataclass(frozen=True)

@@ -42,8 +42,6 @@ STEREO_COLUMNS = ("sample_id", "left", "right", "height", "width", "disp_left", 
                   "dataset", "split", *EVAL_GT_COLUMNS)
 # rendered views of the synthetic set, named by view (dms_ray.views; ll_star / rr_star = ll* / rr*)
 SYNTHETIC_VIEW_COLUMNS = ("ll", "t13", "c", "t23", "rr", "ll_star", "rr_star")
-VIEW_COLUMNS = ("sample_id", "view", "position", "image", "height", "width", "generator",
-                "steps", "scheduler", "seed", "params_key")
 
 STEREO_SCHEMA = pa.schema([
     ("sample_id", pa.string()),

@@ -18,7 +18,6 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from dms_ray.data.rows import view_row
 from dms_ray.data.shards import (
     SYNTHETIC_VIEW_COLUMNS,
     VIEW_SCHEMA,
@@ -27,6 +26,7 @@ from dms_ray.data.shards import (
     part_files,
     read_table,
 )
+from dms_ray.generate.rows import view_row
 from dms_ray.views import ViewSpec, get_view
 
 

@@ -242,3 +242,47 @@ __all__ = [
     "endless_batches", "fill_rows", "load_tables", "read_stereo", "table_batches", "val_examples",
     "val_table", "view_columns",
 ]
+
+
+# --------------------------------------------------------------------------------------------
+# a generated-view folder as multi-view samples, for users' own training code
+# --------------------------------------------------------------------------------------------
+
+
+class MultiViewDataset:
+    """Stereo shards joined with a generated-view folder, one decoded example per sample.
+
+    ``views_dir``: a generation job's ``OUTPUT/views`` (or any folder in that layout);
+    ``stereo_dir``: the stereo shards it was generated from; ``views``: the view names or
+    positions to attach (``"ll"``, ``"c"``, ``"p0.75"``, …: matched by name, else by position).
+    Item ``i`` is an example (module docstring): ``views`` maps each position ``s`` to its
+    image, the real right view at ``1.0`` included. A ``torch.utils.data.Dataset`` by protocol
+    (``__len__`` / ``__getitem__``); batch with ``collate_fn=dms_ray.depth.batch.collate``.
+    """
+
+    def __init__(self, views_dir: str | Path, stereo_dir: str | Path, views: Iterable[str],
+                 split: str | None = None, with_gt: bool = True) -> None:
+        from dms_ray.views import parse_views
+
+        specs = [v for v in parse_views(list(views)) if v.is_generated]
+        stereo = read_table(stereo_dir)
+        if split is not None:
+            stereo = stereo.filter(pc.equal(stereo.column("split"), split))
+        self.table = join_views(stereo, wide_views(views_dir, specs), where=str(views_dir))
+        self.columns = {"right": 1.0, **{v.name: v.position for v in specs}}
+        self.with_gt = with_gt
+
+    def __len__(self) -> int:
+        return self.table.num_rows
+
+    def __getitem__(self, i: int) -> Example:
+        if not 0 <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} samples")
+        return decode_example(self.table.slice(i, 1).to_pylist()[0], self.columns, self.with_gt)
+
+
+def read_multiview(views_dir: str | Path, stereo_dir: str | Path, views: Iterable[str],
+                   split: str | None = None, with_gt: bool = True) -> list[Example]:
+    """Every sample of :class:`MultiViewDataset`, decoded, as a list."""
+    ds = MultiViewDataset(views_dir, stereo_dir, views, split, with_gt)
+    return [ds[i] for i in range(len(ds))]

@@ -14,6 +14,12 @@ from __future__ import annotations
 
 import torch
 
+# The SSIM stabilisers of Monodepth2's 3x3 SSIM (C1 = (0.01 L)^2, C2 = (0.03 L)^2 with L = 1),
+# shared by the torch loss (dms_ray.depth.losses, warped_error) and the numba kernels
+# (dms_ray.depth.photometric_kernels), which must agree bit for bit.
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
 Position = float | torch.Tensor
 
 

@@ -16,9 +16,8 @@ from collections.abc import Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
+from dms_ray.depth.geometry import SSIM_C1, SSIM_C2
 from dms_ray.depth.warped_error import (
-    SSIM_C1,
-    SSIM_C2,
     CompiledWarpedPhotometricError,
     LossInputError,
     WarpedPhotometricError,

@@ -31,7 +31,7 @@ except ImportError:  # pragma: no cover - exercised only without numba
     numba = None
     HAVE_NUMBA = False
 
-from dms_ray.depth.warped_error import SSIM_C1, SSIM_C2
+from dms_ray.depth.geometry import SSIM_C1, SSIM_C2
 
 
 def _jit(fn):

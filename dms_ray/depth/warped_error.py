@@ -21,10 +21,8 @@ from collections.abc import Mapping
 import torch
 import torch.nn.functional as F
 
+from dms_ray.depth.geometry import SSIM_C1, SSIM_C2
 from dms_ray.torch_utils import runs_numba
-
-SSIM_C1 = 0.01**2
-SSIM_C2 = 0.03**2
 
 
 class LossInputError(ValueError):

@@ -2,9 +2,9 @@
 
 The plan is built on the driver and executed by Ray:
 
-1. list the input (``dms_ray.data.inputs``): stereo shards (unreadable files become error rows)
+1. list the input (``dms_ray.generate.inputs``): stereo shards (unreadable files become error rows)
    or a dataset layout (sample references only; files are read by tasks);
-2. resume (``dms_ray.generator.plan``): keep, per sample, only the views still missing from
+2. resume (``dms_ray.generate.plan``): keep, per sample, only the views still missing from
    ``OUTPUT/views`` for the same parameters;
 3. split the samples to do into work units of ``batch_size`` (one Ray block each, so every
    actor gets work and a lost actor or node costs only its units) and check that the actors
@@ -34,7 +34,6 @@ from typing import Any
 import ray
 
 from dms_ray.config import dump_yaml
-from dms_ray.data.inputs import bundled_sample_shards, detect_dataset, list_shard_input
 from dms_ray.data.shards import atomic_write_bytes, remove_stale_temp_files
 from dms_ray.distributed.cluster import (
     ResourceError,
@@ -43,8 +42,9 @@ from dms_ray.distributed.cluster import (
     node_resources,
     use_gpus,
 )
-from dms_ray.generator.outputs import Summary, remove_duplicate_views, stage_seconds, write_errors
-from dms_ray.generator.plan import (
+from dms_ray.generate.inputs import bundled_sample_shards, detect_dataset, list_shard_input
+from dms_ray.generate.outputs import Summary, remove_duplicate_views, stage_seconds, write_errors
+from dms_ray.generate.plan import (
     GenerateConfig,
     Plan,
     existing_views,
@@ -54,7 +54,7 @@ from dms_ray.generator.plan import (
     view_keys,
     work_units,
 )
-from dms_ray.generator.stages import PrepareUnits, ViewWriter
+from dms_ray.generate.stages import PrepareUnits, ViewWriter
 
 log = logging.getLogger(__name__)
 

@@ -27,7 +27,7 @@ import torch
 from dms_ray.config import from_dict, to_dict
 from dms_ray.data.codec import decode_png
 from dms_ray.data.shards import StereoSample, decode_sample
-from dms_ray.distributed.cluster import worker_resources
+from dms_ray.distributed.cluster import ResourceError, worker_resources
 from dms_ray.generator.batches import fill_indices
 from dms_ray.generator.checkpoints import checkpoint_roots, latest_of, local_checkpoints
 from dms_ray.generator.config import GeneratorJobConfig
@@ -185,3 +185,6 @@ def run_ray(cfg: GeneratorJobConfig) -> dict[str, Any]:
 def run(cfg: GeneratorJobConfig) -> dict[str, Any]:
     """Train with ``cfg.backend``: ``ray`` (TorchTrainer) or ``local`` (this process)."""
     return run_local(cfg) if cfg.backend == "local" else run_ray(cfg)
+
+
+__all__ = ["RayContext", "ResourceError", "ray_worker_loop", "run", "run_ray"]

@@ -6,7 +6,7 @@ step takes, ``{"left": [B, 3, H, W], "right": [B, 3, H, W]}`` of floats in [-1, 
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -61,18 +61,3 @@ def fill_indices(n: int, batch_size: int, rng: np.random.Generator) -> np.ndarra
     reps, rest = divmod(batch_size, n)
     idx = np.concatenate([np.tile(np.arange(n), reps), rng.choice(n, rest, replace=False)])
     return rng.permutation(idx)
-
-
-def cycle_batches(pairs: Sequence[tuple[np.ndarray, np.ndarray]], batch_size: int,
-                  crop_hw: tuple[int, int], rng: np.random.Generator, mirror: bool = True
-                  ) -> Iterator[dict[str, torch.Tensor]]:
-    """Endless shuffled augmented batches over an in-memory list of pairs."""
-    if not pairs:
-        raise ValueError("no training pairs")
-    while True:
-        order = rng.permutation(len(pairs))
-        for i in range(0, len(order) - batch_size + 1, batch_size):
-            yield augment_batch([pairs[j] for j in order[i:i + batch_size]], crop_hw, rng, mirror)
-        if len(order) < batch_size:
-            yield augment_batch([pairs[j] for j in rng.integers(0, len(pairs), batch_size)],
-                                crop_hw, rng, mirror)

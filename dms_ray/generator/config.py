@@ -7,6 +7,7 @@ from typing import Literal
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
 from dms_ray.distributed.cluster import check_scaling
+from dms_ray.generator.schedulers import SchedulerKind
 from dms_ray.tracking import TrackingConfig
 
 # ``model.pretrained`` values that build a fresh model instead of loading a folder
@@ -100,7 +101,7 @@ class ValConfig:
     every_steps: int = 200
     max_samples: int = 8
     steps: int = 20
-    scheduler: Literal["ddim", "ddpm"] = "ddim"
+    scheduler: SchedulerKind = "ddim"
     seed: int = 0
     views: tuple[str, ...] = ("r_hat", "l_hat", "ll", "rr", "c")
 

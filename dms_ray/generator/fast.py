@@ -72,7 +72,7 @@ class SamplerOptions:
 
     def pixel_key(self) -> str:
         """The options that change a view's pixels beyond float rounding (reduced precision,
-        tiled VAE), for :func:`dms_ray.generator.plan.params_key`; "" for fp32 whole images,
+        tiled VAE), for :func:`dms_ray.generate.plan.params_key`; "" for fp32 whole images,
         so the keys of views written before these options existed stay valid. Channels-last
         and ``torch.compile`` only reorder float operations and are left out."""
         parts = [] if self.precision == "fp32" else [self.precision]

@@ -23,6 +23,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from dms_ray.generator.schedulers import scheduler_from_config
 from dms_ray.generator.tiny_vae import PixelUnshuffleVAE
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
@@ -81,52 +82,6 @@ def widen_conv_in(
 # --------------------------------------------------------------------------------------------
 # schedulers
 # --------------------------------------------------------------------------------------------
-
-#: Scheduler kinds: ancestral DDPM, deterministic DDIM (eta 0), and two fast multistep ODE
-#: solvers: DPM-Solver++(2M) (Lu et al. 2022, "DPM-Solver++", data-prediction form, order 2)
-#: and UniPC-bh2 (Zhao et al., NeurIPS 2023, order 2 predictor-corrector).
-SCHEDULER_KINDS: tuple[str, ...] = ("ddpm", "ddim", "dpmpp", "unipc")
-
-
-def scheduler_from_config(config: dict[str, Any], kind: str = "ddpm", **overrides: Any) -> Any:
-    """A diffusers scheduler of ``kind`` from a model's (DDPM-style) scheduler config.
-
-    Every kind keeps the config's betas, ``num_train_timesteps``, ``prediction_type`` and
-    ``steps_offset``. The two multistep solvers also get, unless ``overrides`` say otherwise:
-    ``timestep_spacing="trailing"``, so the first step sits at the last training timestep where
-    the sampler's pure-noise start belongs (Lin et al., WACV 2024, Table 2; the DDIM path of the
-    sampler asks for the same), and, for a config with ``clip_sample``, diffusers' thresholding
-    with ``sample_max_value = clip_sample_range``: the threshold ``s`` is clamped to
-    ``[1, clip_sample_range]``, so for a range of 1.0 (the tiny model) it is exactly DDPM /
-    DDIM's clipping of the predicted x0 to [-1, 1]. DDPM and DDIM take the config as it is.
-    """
-    from diffusers import (
-        DDIMScheduler,
-        DDPMScheduler,
-        DPMSolverMultistepScheduler,
-        UniPCMultistepScheduler,
-    )
-
-    classes = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler,
-               "dpmpp": DPMSolverMultistepScheduler, "unipc": UniPCMultistepScheduler}
-    if kind not in classes:
-        raise ValueError(f"unknown scheduler {kind!r}: use one of {sorted(classes)}")
-    cfg = {k: v for k, v in config.items() if not k.startswith("_")}
-    if kind in ("dpmpp", "unipc"):
-        clip = bool(cfg.pop("clip_sample", False))
-        clip_range = float(cfg.pop("clip_sample_range", 1.0))
-        for key in ("variance_type", "set_alpha_to_one", "skip_prk_steps"):
-            cfg.pop(key, None)  # DDPM / DDIM / PNDM-only keys
-        cfg["timestep_spacing"] = "trailing"
-        if clip:
-            cfg.update(thresholding=True, sample_max_value=clip_range)
-        if kind == "dpmpp":
-            cfg.update(algorithm_type="dpmsolver++", solver_order=2)
-        else:
-            cfg.update(solver_type="bh2", solver_order=2, predict_x0=True)
-    cfg.update(overrides)
-    return classes[kind].from_config(cfg)
-
 
 # --------------------------------------------------------------------------------------------
 # the model

@@ -29,10 +29,9 @@ import torch
 from dms_ray.data.padding import pad_to_multiple
 from dms_ray.generator.fast import SamplerOptions, compiled, prepare_module, torch_dtype
 from dms_ray.generator.model import DMSModel
+from dms_ray.generator.schedulers import SCHEDULER_KINDS
 from dms_ray.generator.tiling import tiled_decode, tiled_encode
 from dms_ray.views import ViewSpec
-
-SCHEDULERS = ("ddpm", "ddim", "dpmpp", "unipc")  # model.SCHEDULER_KINDS
 
 
 class SamplerInputError(ValueError):
@@ -149,8 +148,8 @@ class DMSGenerator:
         ``sample_id``. ``unet`` overrides the model's UNet (e.g. EMA weights in validation).
         """
         # 1. check inputs
-        if scheduler not in SCHEDULERS:
-            raise SamplerInputError(f"scheduler {scheduler!r}: use one of {SCHEDULERS}")
+        if scheduler not in SCHEDULER_KINDS:
+            raise SamplerInputError(f"scheduler {scheduler!r}: use one of {SCHEDULER_KINDS}")
         if steps < 1:
             raise SamplerInputError(f"steps must be >= 1, got {steps}")
         views = list(views)
@@ -206,8 +205,7 @@ class DMSGenerator:
         gens = [torch.Generator("cpu").manual_seed(it.seed) for it in chunk]
         shape = tuple(z_ref.shape[1:])
         latents = torch.stack([torch.randn(shape, generator=g) for g in gens], 0)
-        overrides: dict[str, Any] = {"timestep_spacing": "trailing"} if kind == "ddim" else {}
-        sched = model.make_scheduler(kind, **overrides)
+        sched = model.make_scheduler(kind)  # trailing spacing but for DDPM (schedulers.py)
         sched.set_timesteps(steps)
         latents = (latents * sched.init_noise_sigma).to(device, self.state_dtype)  # [N, C, h', w']
         channels_last = self.options.channels_last
@@ -283,3 +281,37 @@ def _to_uint8(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
         interp = cv2.INTER_AREA if x.shape[0] * x.shape[1] > hw[0] * hw[1] else cv2.INTER_LINEAR
         x = cv2.resize(x, (hw[1], hw[0]), interpolation=interp)
     return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+def load_generator(model: str = "tiny", device: str | None = None, max_batch: int = 16,
+                   options: SamplerOptions | None = None) -> DMSGenerator:
+    """A :class:`DMSGenerator` over a loaded model: ``"tiny"`` (bundled) or a DMS folder;
+    ``device`` ``None`` = CUDA when there is one, else CPU."""
+    from dms_ray.generator.model import load
+
+    m = load(model)
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if dev != "cpu":
+        m.to(dev)
+    return DMSGenerator(m, max_batch=max_batch, options=options)
+
+
+def generate_views(generator: DMSGenerator, pairs: Sequence[tuple[Any, Any]],
+                   views: Sequence[str | ViewSpec] = ("ll", "rr", "c"), steps: int = 28,
+                   scheduler: str = "unipc", seed: int = 0,
+                   sample_ids: Sequence[str] | None = None) -> list[dict[str, np.ndarray]]:
+    """Views of in-memory stereo pairs: ``[{view name: uint8 (H, W, 3)}]``, one dict per pair.
+
+    ``pairs``: ``(left, right)`` uint8 ``(H, W, 3)`` arrays (or ``[3, H, W]`` tensors in
+    [0, 1]); ``views``: names, positions or recipes (``"ll"``, ``"p0.75"``, ``"l+x2"``) or
+    :class:`ViewSpec` s. Each (sample id, view, seed) draws its own noise (module docstring), so
+    the default ids (``#0``, ``#1``, …) make a pair's views depend on its place in the list.
+    """
+    from dms_ray.views import parse_views
+
+    specs = [v if isinstance(v, ViewSpec) else parse_views([v])[0] for v in views]
+    ids = list(sample_ids) if sample_ids is not None else [f"#{i}" for i in range(len(pairs))]
+    if len(ids) != len(pairs):
+        raise SamplerInputError(f"{len(ids)} sample ids for {len(pairs)} pairs")
+    inputs = [{"left": left, "right": right, "sample_id": sid} for (left, right), sid in zip(pairs, ids)]
+    return generator.generate_batch(inputs, specs, steps=steps, seed=seed, scheduler=scheduler)

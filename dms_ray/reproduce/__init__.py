@@ -6,7 +6,7 @@ which the bundled tiny generator never trained on) and, for section 5, the real 
 
 1. generated-view quality (the paper's Table 2 and its CARLA table): PSNR/SSIM of r̂, l̂, ll,
    c, rr, ⅓, ⅔ next to copying the source and to forward-warping it with SGM disparity
-   (:mod:`dms_ray.baselines`), plus the warp with exact disparity for orientation; and the
+   (:mod:`dms_ray.baselines.warp`), plus the warp with exact disparity for orientation; and the
    same split by region (:mod:`~dms_ray.reproduce.holes`): the pixels the source sees and the
    holes it cannot (occluded or out of frame), where a warp has nothing to copy;
 2. the view ablation (Table 5): r / + ll + rr / + c / + ll + rr + c in the per-pixel minimum

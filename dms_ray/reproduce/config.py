@@ -26,7 +26,7 @@ RESCALE_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("X=3 (s=1/3)", ("r", "t13")), ("all X", ("r", "ll_star", "rr_star", "ll", "rr", "t23", "c", "t13")))
 METRICS = ("epe_all", "epe_occ", "epe_oof", "px3_all", "px3_occ", "px3_oof")
 # SGM + DMS: the paper's per-pixel minimum over views and this project's visible_mean
-# (``dms_ray.depth.sgm``), each with oracle and generated extra views.
+# (``dms_ray.baselines.sgm``), each with oracle and generated extra views.
 SGM_RULES = ("min", "visible_mean")
 
 # Section headers of RESULTS.md (tests check that every one is there).

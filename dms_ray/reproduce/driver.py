@@ -187,7 +187,7 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
     import torch
 
     from dms_ray.data.synthetic_set import write_synthetic_shards
-    from dms_ray.generator.plan import generator_id
+    from dms_ray.generate.plan import generator_id
     from dms_ray.tracking import git_revision
 
     torch.set_num_threads(1)  # SGM and (with workers = 1) everything else: many small ops

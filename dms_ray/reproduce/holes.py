@@ -60,7 +60,7 @@ class RegionScores:
         self.total = 0
 
     def add(self, pred: np.ndarray, gt: np.ndarray, holes: np.ndarray, win: int = 7) -> None:
-        from dms_ray.generator.evaluation import ssim_map  # imports the sampler (diffusers)
+        from dms_ray.generator.evaluation import ssim_map
 
         err = pred.astype(np.float64) - gt.astype(np.float64)
         smap = ssim_map(pred, gt, win)
@@ -105,7 +105,7 @@ def region_quality(scenes: Sequence[Any], methods: dict[str, dict[str, dict[str,
     ``methods``: name -> sample_id -> view -> uint8 image (e.g. DMS, copy, SGM warp, exact warp);
     ground truth from ``eval_views.ground_truth_image``. Pixels pooled over the scenes.
     """
-    from dms_ray.eval_views import ground_truth_image
+    from dms_ray.generator.evaluation import ground_truth_image
     from dms_ray.views import STANDARD
 
     rows = []
@@ -124,7 +124,7 @@ def hole_sheet(scene: Any, methods: dict[str, dict[str, np.ndarray]], views: Seq
                upscale: int = 2) -> np.ndarray:
     """Rows per view: GT with its holes tinted magenta, then each method with |error| in the
     holes (0–64 grey levels; seen pixels dimmed)."""
-    from dms_ray.eval_views import ground_truth_image
+    from dms_ray.generator.evaluation import ground_truth_image
     from dms_ray.pictures import colorize, grid
     from dms_ray.views import STANDARD
 

@@ -148,7 +148,7 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
     out.append("PSNR in dB, SSIM 7×7 (`dms_ray.generator.evaluation`), whole images. Ground "
                "truth: the real right / left image for r̂ / l̂, the rendered view otherwise. copy "
                "= the source view itself; SGM warp = the source forward-warped with SGM disparity "
-               "(z-buffer, holes filled from the background along the row, `dms_ray.baselines`); "
+               "(z-buffer, holes filled from the background along the row, `dms_ray.baselines.warp`); "
                "exact warp = the same with the exact disparity (not available to a real method). "
                "Paper columns: Table 2's CARLA rows (rendered novel views; r̂ = r ← l, l̂ = l ← r) "
                "and its KITTI 2015 r̂ / l̂ — other data at other sizes: compare trends only.")
@@ -210,7 +210,7 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
     out += [SECTIONS["sgm"], ""]
     out.append(T.sgm_table(sec.sgm))
     out.append(f"Census SGM, {cfg.sgm_max_disp} candidates, 8 paths, multi-view left-right "
-               "check (`dms_ray.depth.sgm`). Two ways to combine the views' matching costs: the "
+               "check (`dms_ray.baselines.sgm`). Two ways to combine the views' matching costs: the "
                "paper's per-pixel minimum, and this project's visible_mean (a minimum pass gives "
                "each view's visibility, then the mean over the views that see the pixel). D1 and "
                "EPE on hole-filled maps (every GT pixel counted, exact masks); density and "

@@ -63,7 +63,7 @@ def contact_sheet(scene: EvalScene, generated: dict[str, np.ndarray],
     """Rows per view: ground truth | DMS | SGM warp | |DMS − GT| (0–64 grey levels)."""
     import cv2
 
-    from dms_ray.eval_views import ground_truth_image
+    from dms_ray.generator.evaluation import ground_truth_image
     from dms_ray.pictures import colorize, grid
     from dms_ray.views import STANDARD
 

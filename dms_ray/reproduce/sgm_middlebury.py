@@ -15,8 +15,8 @@ from dms_ray.reproduce.scenes import EvalScene
 
 def _sgm_metrics(disps: Sequence[np.ndarray], scenes: Sequence[EvalScene]) -> dict[str, float]:
     """Sparse density + hole-filled metrics (every GT pixel counted) with exact masks."""
+    from dms_ray.baselines.sgm import fill_holes_rowwise
     from dms_ray.depth.metrics import stereo_metrics
-    from dms_ray.depth.sgm import fill_holes_rowwise
 
     gt = np.stack([s.sample.disp_left for s in scenes])
     occ, oof = np.stack([s.occ for s in scenes]), np.stack([s.oof for s in scenes])
@@ -37,7 +37,7 @@ def sgm_section(scenes: Sequence[EvalScene], generated: dict[str, dict[str, np.n
                 max_disp: int) -> tuple[dict[str, dict[str, float]], dict[str, list[np.ndarray]]]:
     """SGM with 2 views, and with {ll, rr, c} from the rendered set (oracle) or the generator,
     each combined by the paper's per-pixel minimum and by this project's ``visible_mean``."""
-    from dms_ray.depth.sgm import sgm
+    from dms_ray.baselines.sgm import sgm
 
     names = ["sgm"] + [sgm_method(rule, src) for rule in SGM_RULES
                        for src in ("oracle", "generated")]
@@ -68,10 +68,10 @@ def middlebury_section(cfg: ReproduceConfig) -> tuple[dict[str, dict[str, float]
     and hole-filled metrics, and the mean run time over ``middlebury_repeats`` after a warm-up."""
     import cv2
 
-    from dms_ray.baselines import opencv_sgbm
+    from dms_ray.baselines.sgm import fill_holes_rowwise, sgm
+    from dms_ray.baselines.warp import opencv_sgbm
     from dms_ray.data.sample import middlebury_motorcycle
     from dms_ray.depth.metrics import stereo_metrics
-    from dms_ray.depth.sgm import fill_holes_rowwise, sgm
 
     pair = middlebury_motorcycle(cfg.middlebury_scale)
     methods: dict[str, Callable[[], np.ndarray]] = {

@@ -17,8 +17,8 @@ def warp_baselines(scenes: Sequence[EvalScene], views: Sequence[str], max_disp: 
     """Forward-warped views of every scene: with SGM disparity and with exact disparity.
 
     shift = s - base(source): the left image with the left disparity, the right image with the
-    right disparity (SGM with the pair mirrored, :func:`dms_ray.baselines.sgm_disparities`)."""
-    from dms_ray.baselines import forward_warp, sgm_disparities
+    right disparity (SGM with the pair mirrored, :func:`dms_ray.baselines.warp.sgm_disparities`)."""
+    from dms_ray.baselines.warp import forward_warp, sgm_disparities
     from dms_ray.views import BASE, STANDARD
 
     by_sgm: dict[str, dict[str, np.ndarray]] = {}
@@ -41,7 +41,7 @@ def view_quality(scenes: Sequence[EvalScene], generated: dict[str, dict[str, np.
                  warped_sgm: dict[str, dict[str, np.ndarray]],
                  warped_gt: dict[str, dict[str, np.ndarray]]) -> list[dict[str, Any]]:
     """Per view: PSNR/SSIM of DMS, copy, warp (SGM), warp (exact disparity) via ``score_views``."""
-    from dms_ray.eval_views import score_views
+    from dms_ray.generator.evaluation import score_views
     from dms_ray.views import STANDARD
 
     views = [STANDARD[v] for v in EVAL_VIEWS]

@@ -23,7 +23,7 @@ The plan, built on the driver (:func:`run_sweep`):
    with their step and, at the end, the best checkpoint and the pictures. The depth job's own
    MLflow logging is switched off in the trial so there is exactly one run per trial;
 5. finish: trial runs left RUNNING by a killed worker are closed (FAILED / KILLED), failures
-   (with retries) are listed, ``compare`` (:mod:`dms_ray.compare`) writes the ablation table to
+   (with retries) are listed, ``compare`` (:mod:`dms_ray.sweep.compare`) writes the ablation table to
    ``OUTPUT/<stamp>/compare`` and the parent run, and :meth:`SweepResult.report` prints where
    the store is and the exact ``jobs/compare.py`` / ``mlflow ui`` commands. Tune retries
    (``max_failures``) are for lost workers and nodes only: a deterministic failure (a plug-in

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dms_ray.config import ConfigError, load_config, replace
-from dms_ray.generator.plan import GenerateConfig
+from dms_ray.generate.plan import GenerateConfig
 from dms_ray.tracking import TrackingConfig
 
 ORACLE = "oracle"

@@ -326,8 +326,9 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
 def compare_sweep(experiment: str, tracking_uri: str, parent_id: str, folder: Path) -> str:
     """The ablation table of this sweep's finished trials (Markdown + CSV + bar chart in
     ``folder``, also logged to the parent run under ``compare/``); returns the Markdown."""
-    from dms_ray import compare, tracking
+    from dms_ray import tracking
     from dms_ray.data.shards import atomic_write_bytes
+    from dms_ray.sweep import compare
 
     rows = compare.aggregate(compare.runs_table(experiment, tracking_uri, parent_run_id=parent_id))
     if not rows:

@@ -1,10 +1,10 @@
-"""Matching costs of SGM (:mod:`dms_ray.depth.sgm`), including the DMS multi-view cost.
+"""Matching costs of SGM (:mod:`dms_ray.baselines.sgm`), including the DMS multi-view cost.
 
 Census codes and their Hamming distance (SWAR popcount), truncated absolute colour difference, the
 per-view cost volumes between ``ref(x)`` and ``view_t(x - t·d)`` at any relative position ``t``
 (linear interpolation between the two neighbouring integer offsets), the paper's minimum over
 views, the z-buffer visibility of each view given a disparity map, and the mean over the views
-that see a pixel. :class:`SGMInputError` is raised here and by :func:`dms_ray.depth.sgm.sgm`.
+that see a pixel. :class:`SGMInputError` is raised here and by :func:`dms_ray.baselines.sgm.sgm`.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def census_transform(gray: torch.Tensor, window: tuple[int, int] = (7, 9),
     if wh % 2 == 0 or ww % 2 == 0 or wh * ww - 1 > 63 or wh < 1 or ww < 1:
         raise SGMInputError(f"census window must be odd with h*w - 1 <= 63, got {window}")
     if compiled and gray.device.type == "cpu":
-        from dms_ray.depth.sgm_kernels import census_codes
+        from dms_ray.baselines.sgm_kernels import census_codes
 
         return torch.from_numpy(census_codes(gray.numpy(), (wh, ww)))
     h, w = gray.shape
@@ -100,7 +100,7 @@ def _integer_offset_costs(
         ``[K, H, W]`` float32.
     """
     if compiled and cost == "census" and ref.device.type == "cpu":
-        from dms_ray.depth.sgm_kernels import census_offset_costs
+        from dms_ray.baselines.sgm_kernels import census_offset_costs
 
         hwk = census_offset_costs(ref.numpy(), other.numpy(), np.asarray(offsets, np.int64),
                                   cost_max)  # [H, W, K]: a [K, H, W] view, no copy

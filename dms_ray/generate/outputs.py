@@ -30,7 +30,7 @@ from dms_ray.data.shards import VIEW_SCHEMA, atomic_write_bytes, part_files, tem
 
 ERROR_SCHEMA = pa.schema([("sample_id", pa.string()), ("stage", pa.string()), ("message", pa.string())])
 
-#: Seconds a unit spent in each phase (``dms_ray.generator.stages``: each status row carries its
+#: Seconds a unit spent in each phase (``dms_ray.generate.stages``: each status row carries its
 #: share of its unit's): reading and decoding the inputs (a CPU task), waiting for the actor's
 #: sampler, sampling, PNG encoding, the Parquet part, the optional PNG tree and pictures.
 TIMING_FIELDS = ("decode_s", "wait_s", "sample_s", "encode_s", "write_s", "extras_s")

@@ -1,6 +1,6 @@
 """Compiled (numba) CPU kernels of SGM: census costs, the 8/4-path aggregation, the winner search.
 
-The torch code of :mod:`dms_ray.depth.sgm` and :mod:`dms_ray.depth.sgm_cost` steps a whole row
+The torch code of :mod:`dms_ray.baselines.sgm` and :mod:`dms_ray.baselines.sgm_cost` steps a whole row
 or column of paths per tensor op; on a CPU each of those ~10 small ops per step costs more in
 dispatch and memory traffic than the arithmetic. These kernels run the same recurrences pixel by
 pixel with the disparity axis innermost and contiguous (``[H, W, D]``), as Hirschmüller's
@@ -257,7 +257,7 @@ def _census(padded, wh, ww, out):  # pragma: no cover - compiled
 
 
 def census_codes(gray: np.ndarray, window: tuple[int, int]) -> np.ndarray:
-    """:func:`dms_ray.depth.sgm_cost.census_transform` (same bits, replicate border) compiled."""
+    """:func:`dms_ray.baselines.sgm_cost.census_transform` (same bits, replicate border) compiled."""
     out = np.empty(gray.shape, np.int64)
     rh, rw = window[0] // 2, window[1] // 2
     padded = np.pad(np.asarray(gray, dtype=np.float32), ((rh, rh), (rw, rw)), mode="edge")

@@ -4,7 +4,7 @@ Ray Data runs them (``dms_ray.distributed.generate``); a test or a GPU box can c
 directly:
 
 1. :class:`PrepareUnits` (CPU tasks): a work unit (a few sample ids) -> raw rows read from the
-   stereo shards or the dataset folder (:mod:`dms_ray.data.rows`); a bad sample becomes an
+   stereo shards or the dataset folder (:mod:`dms_ray.generate.rows`); a bad sample becomes an
    error row;
 2. :class:`ViewWriter` (one per actor): loads the generator once, runs the DMS sampler on each
    unit, writes one Parquet part per unit (plus an optional PNG tree and contact sheets) and
@@ -15,7 +15,7 @@ directly:
 
 Both record where a unit's time went (``outputs.TIMING_FIELDS``: seconds, each status row
 carrying its share of its unit's), so the job can say how much was decoding, sampling, PNG encoding, Parquet
-writes, or waiting (:func:`dms_ray.generator.outputs.stage_seconds`).
+writes, or waiting (:func:`dms_ray.generate.outputs.stage_seconds`).
 """
 
 from __future__ import annotations
@@ -34,10 +34,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dms_ray.data.codec import encode_png
-from dms_ray.data.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw, view_row
 from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample
-from dms_ray.generator.outputs import TIMING_FIELDS, write_part
-from dms_ray.generator.plan import GenerateConfig, generator_id, view_keys
+from dms_ray.generate.outputs import TIMING_FIELDS, write_part
+from dms_ray.generate.plan import GenerateConfig, generator_id, view_keys
+from dms_ray.generate.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw, view_row
 
 SHARD_COLUMNS = ["sample_id", "left", "right", "height", "width", "disp_left"]
 

@@ -40,7 +40,7 @@ reference costs one more SGM pass.
 Loops run over the rows and columns of a scan (one small tensor op per step), never over pixels.
 
 The matching costs (census, AD, the per-view volumes, visibility) are in
-:mod:`dms_ray.depth.sgm_cost`; this module aggregates, selects, checks and fills.
+:mod:`dms_ray.baselines.sgm_cost`; this module aggregates, selects, checks and fills.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from dms_ray.depth.sgm_cost import (
+from dms_ray.baselines.sgm_cost import (
     SGMInputError,
     census_transform,
     to_gray,
@@ -212,14 +212,14 @@ def _aggregate_and_select(volume: torch.Tensor, p1: float, p2: float, paths: int
                           compiled: bool) -> torch.Tensor:
     """:func:`aggregate_costs` then :func:`winner_take_all`: ``[D, H, W]`` → ``[H, W]``.
 
-    ``compiled``: the numba kernels of :mod:`dms_ray.depth.sgm_kernels` on a ``[H, W, D]`` copy
+    ``compiled``: the numba kernels of :mod:`dms_ray.baselines.sgm_kernels` on a ``[H, W, D]`` copy
     (the same arithmetic; bit-identical for integer costs and constant penalties).
     """
     if not compiled:
         return winner_take_all(aggregate_costs(volume, p1, p2, paths, gray, p2_gamma), subpixel)
     if paths not in (4, 8):
         raise SGMInputError(f"paths must be 4 or 8, got {paths}")
-    from dms_ray.depth.sgm_kernels import BACKWARD_PATHS, FORWARD_PATHS, aggregate_hwd, winner_hwd
+    from dms_ray.baselines.sgm_kernels import BACKWARD_PATHS, FORWARD_PATHS, aggregate_hwd, winner_hwd
 
     num_disp, h, w = volume.shape
     if p2_gamma is None:
@@ -403,7 +403,7 @@ def sgm(
 
 def _use_kernels(kernel: str, device: torch.device) -> bool:
     """Whether ``sgm`` runs the numba kernels (``kernel`` as :func:`sgm` documents)."""
-    from dms_ray.depth.sgm_kernels import HAVE_NUMBA
+    from dms_ray.baselines.sgm_kernels import HAVE_NUMBA
 
     return runs_numba(kernel, HAVE_NUMBA and device.type == "cpu", "sgm",
                       "numba and a CPU device", SGMInputError)

@@ -19,6 +19,7 @@ from typing import Literal
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
 from dms_ray.data.shards import ShardError
 from dms_ray.generator.fast import SamplerOptions
+from dms_ray.generator.schedulers import SchedulerKind
 from dms_ray.tracking import TrackingConfig
 from dms_ray.views import ViewSpec, parse_views
 
@@ -37,7 +38,7 @@ class GenerateConfig:
     # (benchmarks/solver_study.py; its model card). kitti / sceneflow / sintel.yaml keep the
     # paper's DDPM recipes for SD2 checkpoints, which that study does not cover.
     steps: int = 28
-    scheduler: Literal["ddim", "ddpm", "dpmpp", "unipc"] = "unipc"  # model.SCHEDULER_KINDS
+    scheduler: SchedulerKind = "unipc"
     seed: int = 0
     batch_size: int = 4  # samples per work unit: one Ray block, one actor call, one Parquet part
     unet_batch: int = 16  # max views per UNet forward
@@ -123,7 +124,7 @@ def generator_id(name: str) -> str:
 
 def existing_views(views_dir: Path) -> dict[tuple[str, str], str]:
     """(sample_id, view) -> params_key of what ``views_dir`` already holds."""
-    from dms_ray.generator.outputs import views_on_disk
+    from dms_ray.generate.outputs import views_on_disk
 
     return {pair: keys[0] for pair, keys in views_on_disk(views_dir).items()}
 

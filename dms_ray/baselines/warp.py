@@ -21,7 +21,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from dms_ray.depth.sgm import fill_holes_rowwise, sgm
+from dms_ray.baselines.sgm import fill_holes_rowwise, sgm
 
 SPLAT_MODES = ("two_tap", "nearest")
 
