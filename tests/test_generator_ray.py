@@ -21,7 +21,7 @@ def test_two_worker_torch_trainer_trains_checkpoints_and_resumes(ray_cluster, tm
     shards = tmp_path / "shards"
     write_synthetic_shards(shards, 10, 32, 64, seed=5, val_fraction=0.2)
     items = [f"data.shards=[{shards}]", f"output={tmp_path / 'out'}",
-             "scaling.num_workers=2",
+             "scaling.workers=2",
              "train.batch_size=2", "train.effective_batch=4", "train.max_steps=2",
              "train.warmup_steps=1", "train.num_threads=1", "data.crop=[32, 64]",
              "checkpoint.every_steps=2", "val.every_steps=2", "val.max_samples=1",
@@ -50,7 +50,7 @@ def test_workers_that_would_starve_the_data_reads_are_refused_in_seconds(ray_clu
     shards = tmp_path / "shards"
     write_synthetic_shards(shards, 4, 32, 64, seed=5, val_fraction=0.25)
     cfg = load_config(GeneratorJobConfig, "conf/generator/debug.yaml", [
-        f"data.shards=[{shards}]", f"output={tmp_path / 'out'}", "scaling.num_workers=2",
+        f"data.shards=[{shards}]", f"output={tmp_path / 'out'}", "scaling.workers=2",
         "train.effective_batch=4", "scaling.cpus_per_worker=1", "tracking.enabled=false"])
     t0 = time.perf_counter()
     with pytest.raises(ResourceError, match=r"2 Ray Train worker\(s\) x 1 CPU do not leave 1 CPU "

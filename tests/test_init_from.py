@@ -205,7 +205,7 @@ def test_generator_init_from_loads_the_unet_and_starts_at_step_0(
 def test_generator_init_from_bad_sources_name_the_file(pretrained_generator, gen_shards,
                                                        tmp_path, capsys):
     from dms_ray.generator.loop import prepare
-    from dms_ray.init_from import InitFromError
+    from dms_ray.train.init_from import InitFromError
     from jobs.train_generator import main
 
     missing = tmp_path / "missing"

@@ -18,7 +18,7 @@ from dms_ray import tracking
 from dms_ray.config import load_config, replace
 from dms_ray.data.shards import read_table
 from dms_ray.data.synthetic_set import write_synthetic_shards
-from dms_ray.staging import STAGING_PREFIX, commit_folder, staging_folder
+from dms_ray.train.staging import STAGING_PREFIX, commit_folder, staging_folder
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
@@ -185,12 +185,12 @@ def _crafted(path: Path, marker: Path, **plain) -> None:
 
 
 def test_a_crafted_pickle_in_a_checkpoint_is_refused(shards, tmp_path):
-    from dms_ray.depth.checkpoints import UnsafeCheckpointError as DepthUnsafe
     from dms_ray.depth.checkpoints import read_checkpoint
     from dms_ray.depth.loop import train_depth_inprocess
     from dms_ray.depth.step import StepState
-    from dms_ray.generator.checkpoints import TRAIN_STATE, UnsafeCheckpointError, restore_checkpoint
+    from dms_ray.generator.checkpoints import TRAIN_STATE, restore_checkpoint
     from dms_ray.generator.training import StepSettings, make_train_state
+    from dms_ray.train.checkpoints import UnsafeCheckpointError  # one for both jobs
 
     marker = tmp_path / "pwned"
     net = torch.nn.Linear(2, 1)
@@ -205,9 +205,9 @@ def test_a_crafted_pickle_in_a_checkpoint_is_refused(shards, tmp_path):
     depth_folder = tmp_path / "depth" / "checkpoints" / "checkpoint_00000002"
     _crafted(depth_folder / "state.pt", marker, model=net.state_dict())
     (depth_folder / "meta.json").write_text('{"global_step": 2}')
-    with pytest.raises(DepthUnsafe, match="refused"):
+    with pytest.raises(UnsafeCheckpointError, match="refused"):
         read_checkpoint(depth_folder, net, StepState(torch.optim.SGD(net.parameters(), lr=1.0)))
-    with pytest.raises(DepthUnsafe) as err:
+    with pytest.raises(UnsafeCheckpointError) as err:
         train_depth_inprocess(depth_config(shards, tmp_path / "depth", "train.max_steps=3"))
     assert str(depth_folder / "state.pt") in str(err.value)
     assert not marker.exists()
@@ -248,7 +248,7 @@ def test_leftover_staging_folders_are_swept_at_the_next_start(shards, tmp_path, 
         (p / "train_state.pt").write_bytes(b"half")
     kept = depth_out / "checkpoints" / "checkpoint_00000002"
     kept.mkdir()
-    with caplog.at_level(logging.WARNING, logger="dms_ray.staging"):
+    with caplog.at_level(logging.WARNING, logger="dms_ray.train.staging"):
         prepare(gen_config(shards, gen_out))
         start_job(depth_config(shards, depth_out), 1)
     assert not [p for p in planted if p.exists()]

@@ -13,7 +13,7 @@ train:
   seed: 0
   log_every: 10
 scaling:
-  num_workers: 1
+  workers: 1
   use_gpu: auto           # GPUs only when the Ray cluster has them
 checkpoint:
   keep: 3

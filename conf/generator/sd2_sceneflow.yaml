@@ -26,7 +26,7 @@ train:
   mixed_precision: fp16
   ema_decay: 0.0
 scaling:
-  num_workers: 1
+  workers: 1
   use_gpu: auto
   cpus_per_worker: 4
 checkpoint:

@@ -18,7 +18,7 @@ train:
   ema_decay: 0.995
   num_threads: 2
 scaling:
-  num_workers: 1
+  workers: 1
   # auto: up to 1 CPU per worker, less where data_cpus would not stay free for the reads
   cpus_per_worker: auto
   data_cpus: 1          # whole CPUs kept free on one node for Ray Data

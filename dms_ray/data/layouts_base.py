@@ -21,7 +21,7 @@ from dms_ray.data.disparity_io import read_disparity
 from dms_ray.data.formats import read_image, read_mask
 from dms_ray.data.shards import StereoSample
 
-# the public module's name, as before the split: log configuration and filters keep working
+# one logger for the layout modules, under the public module's name (log configs name it)
 log = logging.getLogger("dms_ray.data.layouts")
 
 

@@ -2,20 +2,18 @@
 ``meta.json`` (``global_step``, backbone, views, the MLflow run id, …), plain torch.
 
 The same folder is what Ray Train stores (``ray.train.Checkpoint.from_directory``) and what the
-in-process runner keeps under ``OUTPUT/checkpoints`` (:class:`LocalCheckpoints`). It is written
-in a staging folder inside the output first (:mod:`dms_ray.staging`; :func:`sweep_leftovers`
+in-process runner keeps under ``OUTPUT/checkpoints`` (:func:`local_checkpoints`). It is written
+in a staging folder inside the output first (:mod:`dms_ray.train.staging`; :func:`sweep_leftovers`
 removes what a killed run left). ``state.pt`` holds tensors and plain values only and is read
 with ``torch.load(weights_only=True)``: a file that would unpickle anything else is refused.
 
-:func:`init_from` reads ``train.init_from`` (weights only, :mod:`dms_ray.init_from`): a
+:func:`init_from` reads ``train.init_from`` (weights only, :mod:`dms_ray.train.init_from`): a
 checkpoint folder, a run's output folder (its newest checkpoint) or a weights file.
 """
 
 from __future__ import annotations
 
 import json
-import pickle
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -24,27 +22,18 @@ import torch
 from dms_ray.depth.config import DepthConfig
 from dms_ray.depth.data import DepthDataError
 from dms_ray.depth.step import StepState
-from dms_ray.init_from import InitFromError, json_step, load_into, newest_checkpoint, read_weights
-from dms_ray.staging import commit_folder, sweep_staging
 from dms_ray.torch_utils import unwrap
+from dms_ray.train.checkpoints import (
+    load_state_file,
+    output_root,
+    ray_root,
+)
+from dms_ray.train.context import LocalCheckpoints
+from dms_ray.train.init_from import InitFromError, json_step, load_into, newest_checkpoint, read_weights
+from dms_ray.train.staging import sweep_staging
 
 STATE_FILE = "state.pt"
 META_FILE = "meta.json"
-
-
-class UnsafeCheckpointError(ValueError):
-    """A ``state.pt`` holding pickled objects other than tensors and plain values."""
-
-
-def load_state_file(path: Path) -> dict:
-    """``torch.load(path, weights_only=True)``; a refused unpickling names the file."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UnsafeCheckpointError(
-            f"{path}: refused to load: it holds pickled objects other than tensors and plain "
-            f"values (torch.load weights_only=True: {first})") from exc
 
 
 def write_checkpoint(folder: Path, model: torch.nn.Module, state: StepState, cfg: DepthConfig
@@ -84,8 +73,7 @@ def checkpoint_step(folder: str | Path) -> int:
 
 def checkpoint_roots(cfg: DepthConfig) -> tuple[Path, Path]:
     """Where the in-process runner and Ray Train keep this run's checkpoints (and stage them)."""
-    out = Path(cfg.output).expanduser().resolve()
-    return out / "checkpoints", out / "ray" / cfg.name
+    return output_root(cfg.output) / "checkpoints", ray_root(cfg.output, cfg.name)
 
 
 def sweep_leftovers(cfg: DepthConfig) -> list[Path]:
@@ -93,28 +81,10 @@ def sweep_leftovers(cfg: DepthConfig) -> list[Path]:
     return sweep_staging(*checkpoint_roots(cfg))
 
 
-class LocalCheckpoints:
-    """In-process checkpoints: ``OUTPUT/checkpoints/checkpoint_NNNNNNNN`` (last ``keep``)."""
-
-    def __init__(self, root: Path, keep: int) -> None:
-        self.root = root
-        self.keep = keep
-
-    def all(self) -> list[Path]:
-        if not self.root.is_dir():
-            return []
-        return sorted(p for p in self.root.glob("checkpoint_*") if (p / META_FILE).is_file())
-
-    def latest(self) -> Path | None:
-        found = self.all()
-        return found[-1] if found else None
-
-    def commit(self, staged: Path) -> Path:
-        """Move a written checkpoint folder into place atomically; prune old ones."""
-        final = commit_folder(staged, self.root / f"checkpoint_{checkpoint_step(staged):08d}")
-        for old in self.all()[: -self.keep]:
-            shutil.rmtree(old)
-        return final
+def local_checkpoints(cfg: DepthConfig) -> LocalCheckpoints:
+    """The in-process runner's store: ``OUTPUT/checkpoints/checkpoint_NNNNNNNN``, the last
+    ``train.keep_last``."""
+    return LocalCheckpoints(checkpoint_roots(cfg)[0], cfg.train.keep_last, META_FILE, checkpoint_step)
 
 
 class DepthInitError(InitFromError, DepthDataError):
@@ -170,7 +140,7 @@ def init_from(model: torch.nn.Module, cfg: DepthConfig) -> dict[str, Any]:
 
 
 __all__ = [
-    "META_FILE", "STATE_FILE", "DepthInitError", "LocalCheckpoints", "UnsafeCheckpointError",
-    "checkpoint_roots", "checkpoint_step", "init_from", "init_source", "load_state_file",
-    "read_checkpoint", "sweep_leftovers", "write_checkpoint",
+    "META_FILE", "STATE_FILE", "DepthInitError", "checkpoint_roots", "local_checkpoints",
+    "checkpoint_step", "init_from", "init_source", "read_checkpoint", "sweep_leftovers",
+    "write_checkpoint",
 ]

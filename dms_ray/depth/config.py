@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
-from dms_ray.distributed.cluster import check_scaling
 from dms_ray.tracking import TrackingConfig
+from dms_ray.train.scaling import ScalingConfig
 from dms_ray.views import ViewSpec, parse_views
 
 ORACLE = "oracle"
@@ -137,26 +137,6 @@ class EvalConfig:
                              f"{self.min_depth}, {self.max_depth}")
         if not self.focal_baseline > 0:
             raise ValueError(f"eval.focal_baseline must be > 0, got {self.focal_baseline}")
-
-
-@dataclass(frozen=True)
-class ScalingConfig:
-    """workers: Ray Train workers; use_gpu: auto (only when the cluster has a GPU per worker),
-    yes, no; cpus_per_worker: Ray resources per worker, auto = up to 1, less where the workers
-    would leave no ``data_cpus`` free on any node for Ray Data (dms_ray.distributed.cluster);
-    max_failures: times a lost worker restarts the group from the last checkpoint (Ray
-    Train's ``FailureConfig``) before the run fails."""
-
-    workers: int = 1
-    use_gpu: str = "auto"
-    cpus_per_worker: Literal["auto"] | float = "auto"
-    data_cpus: float = 1.0  # whole CPUs kept free on one node for Ray Data
-    max_failures: int = 2
-
-    def __post_init__(self) -> None:
-        if self.workers < 1 or self.use_gpu not in ("auto", "yes", "no"):
-            raise ValueError("scaling.workers >= 1 and scaling.use_gpu in auto, yes, no")
-        check_scaling(self.cpus_per_worker, self.data_cpus, self.max_failures)
 
 
 @dataclass(frozen=True)

@@ -23,9 +23,8 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -38,10 +37,10 @@ from dms_ray.depth.backbones import build_backbone, is_stereo, tiny_kwargs
 from dms_ray.depth.batch import collate, move_batch, random_crop
 from dms_ray.depth.checkpoints import (
     META_FILE,
-    LocalCheckpoints,
     checkpoint_roots,
     checkpoint_step,
     init_from,
+    local_checkpoints,
     read_checkpoint,
     sweep_leftovers,
     write_checkpoint,
@@ -59,62 +58,13 @@ from dms_ray.depth.data import (
 )
 from dms_ray.depth.evaluation import eval_and_pictures
 from dms_ray.depth.step import StepState, autocast_dtype, cosine_schedule, make_scaler, train_step
-from dms_ray.staging import staging_folder
+from dms_ray.train import runs
+from dms_ray.train.context import LocalContext, ReportFn, TrainContext
+from dms_ray.train.staging import staging_folder
 
 log = logging.getLogger(__name__)
 
 RESULT_FILE = "result.json"
-
-
-class ReportFn(Protocol):
-    """``report(metrics, checkpoint_dir)``: called on every rank at each evaluation /
-    checkpoint step (the same steps everywhere); rank 0 passes a freshly written checkpoint
-    folder (or None) and the callee owns it afterwards."""
-
-    def __call__(self, metrics: dict[str, float], checkpoint: Path | None, /) -> None: ...
-
-
-class TrainContext(Protocol):
-    """Where :func:`fit` runs: its rank, device, model wrapping and where reports go."""
-
-    rank: int
-    world_size: int
-    device: torch.device
-    staging_root: Path  # rank 0 writes checkpoints in ``staging_root/.staging-<uuid>`` first
-
-    def prepare_model(self, model: torch.nn.Module) -> torch.nn.Module:
-        """The network (already on ``device``) as trained: DDP-wrapped when there are several
-        workers."""
-        ...
-
-    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
-        """See :class:`ReportFn` (on Ray Train this call is the workers' barrier). Rank 0's
-        ``checkpoint_dir`` is a staging folder inside the output: move it away or copy it
-        during the call; what is left of it afterwards is removed."""
-        ...
-
-
-class LocalContext:
-    """This process, one worker: checkpoints committed to a :class:`LocalCheckpoints` store,
-    then handed to an optional ``report(metrics, committed_folder)``."""
-
-    rank = 0
-    world_size = 1
-
-    def __init__(self, store: LocalCheckpoints, device: torch.device,
-                 report: ReportFn | None = None) -> None:
-        self.store = store
-        self.staging_root = store.root  # beside the checkpoints: committing is a rename
-        self.device = device
-        self._report = report
-
-    def prepare_model(self, model: torch.nn.Module) -> torch.nn.Module:
-        return model
-
-    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
-        path = self.store.commit(checkpoint_dir) if checkpoint_dir is not None else None
-        if self._report is not None:
-            self._report(metrics, path)
 
 
 def build_model(cfg: DepthConfig) -> torch.nn.Module:
@@ -133,24 +83,6 @@ def build_model(cfg: DepthConfig) -> torch.nn.Module:
 # --------------------------------------------------------------------------------------------
 # the per-worker loop
 # --------------------------------------------------------------------------------------------
-
-
-def _tracking(cfg: DepthConfig, rank: int, run_id: str | None, extra_params: dict[str, Any]
-              ) -> AbstractContextManager[Any]:
-    """Rank 0's MLflow run (continued when ``run_id`` is known); a no-op elsewhere."""
-    if rank != 0 or not cfg.tracking.enabled:
-        return nullcontext(None)
-    params = None if run_id else {**to_dict(cfg), **extra_params}
-    return tracking.start_run(cfg.tracking.experiment, cfg.tracking.run_name or cfg.name,
-                              tracking_uri=cfg.tracking.tracking_uri, params=params,
-                              parent_run_id=None if run_id else cfg.tracking.parent_run_id,
-                              run_id=run_id, nested=False)
-
-
-def _metric_logger(run: Any) -> Callable[[dict[str, float], int], None]:
-    if run is None:
-        return lambda metrics, step: None
-    return lambda metrics, step: tracking.log_metrics(metrics, step=step)
 
 
 def _initial_eval(net: torch.nn.Module, cfg: DepthConfig, val_examples: list[Example],
@@ -221,10 +153,11 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
              "global_batch": cfg.train.batch_size * ctx.world_size, "stereo": is_stereo(core),
              **init_info}
     last: dict[str, Any] = {"global_step": state.global_step}
-    with _tracking(cfg, rank, state.extra.get("mlflow_run_id"), extra) as run:
+    with runs.training_run(cfg.tracking, cfg.name, rank, state.extra.get("mlflow_run_id"),
+                           {**to_dict(cfg), **extra}, cfg.tracking.tracking_uri) as run:
         if run is not None:
             state.extra["mlflow_run_id"] = run.info.run_id
-        log_fn = _metric_logger(run)
+        log_fn = runs.metric_logger(run)
         window: list[dict[str, float]] = []
         t_window = time.perf_counter()
         if state.global_step >= max_steps:  # nothing left: report the evaluation only
@@ -350,7 +283,7 @@ def train_depth_inprocess(cfg: DepthConfig, report: ReportFn | None = None) -> d
     with the committed checkpoint folder (or None), e.g. to forward to Ray Tune.
     """
     cfg, train, val = start_job(cfg, 1)
-    store = LocalCheckpoints(Path(cfg.output) / "checkpoints", cfg.train.keep_last)
+    store = local_checkpoints(cfg)
     resume = store.latest()
     start = checkpoint_step(resume) if resume is not None else 0
     device = torch.device("cuda" if torch.cuda.is_available() and cfg.scaling.use_gpu != "no"

@@ -27,19 +27,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Literal
 
+from dms_ray.train.scaling import check_scaling
+
 DATA_CPUS = 1.0  # default whole CPUs a Ray Train job keeps free for its Ray Data tasks
-
-
-def check_scaling(cpus_per_worker: float | str, data_cpus: float, max_failures: int) -> None:
-    """The checks of a training job's ``scaling`` section (both training jobs share them)."""
-    if cpus_per_worker != "auto" and (isinstance(cpus_per_worker, str) or cpus_per_worker < 0):
-        raise ValueError(f"scaling.cpus_per_worker must be auto or >= 0, got {cpus_per_worker!r}")
-    if data_cpus < 1 or data_cpus != int(data_cpus):
-        raise ValueError(f"scaling.data_cpus must be a whole number of CPUs >= 1, got "
-                         f"{data_cpus:g} (inside Ray Train, Ray Data is given only the whole CPUs "
-                         f"left free on a node)")
-    if max_failures < -1:
-        raise ValueError(f"scaling.max_failures must be >= 0 (or -1: no limit), got {max_failures}")
 
 
 class ResourceError(ValueError):

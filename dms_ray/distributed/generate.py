@@ -231,7 +231,7 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
         # took both units of a 2-unit job and the idle second actor was released)
         calls = calls_per_actor(len(units), n_actors)
         ds = ds.map_batches(
-            ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads),
+            ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads, keys),
             batch_format="pyarrow", batch_size=None,
             compute=ray.data.ActorPoolStrategy(
                 size=n_actors, max_concurrent_calls_per_actor=calls, max_tasks_in_flight_per_actor=calls,

@@ -4,8 +4,8 @@ every worker of a Ray Train v2 ``TorchTrainer``.
 1. the driver checks the inputs and resolves the config (:func:`dms_ray.depth.loop.start_job`:
    a missing view fails before any worker starts);
 2. ``ray.data.from_arrow`` of the train split -> ``TorchTrainer(datasets={"train": ...})`` with
-   ``ScalingConfig(num_workers, use_gpu)`` (GPUs only when the cluster has one per worker,
-   :func:`dms_ray.distributed.cluster.use_gpus`) and ``RunConfig(name, storage_path=OUTPUT/ray,
+   ``ScalingConfig(num_workers=scaling.workers, use_gpu)`` (GPUs only when the cluster has one
+   per worker, :func:`dms_ray.distributed.cluster.use_gpus`) and ``RunConfig(name, storage_path=OUTPUT/ray,
    CheckpointConfig(num_to_keep))``;
 3. every worker runs ``fit`` on its ``get_dataset_shard("train")`` (:func:`ray_batches`), DDP
    via ``prepare_model``, checkpoints through ``ray.train.report`` (rank 0 writes them in
@@ -26,13 +26,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from dms_ray import tracking
 from dms_ray.config import from_dict, to_dict
 from dms_ray.depth.checkpoints import META_FILE, checkpoint_roots, checkpoint_step
 from dms_ray.depth.config import DepthConfig
 from dms_ray.depth.data import Example, Rows, endless_batches, fill_rows, val_examples, warn_small
 from dms_ray.depth.loop import finish, fit, read_result, start_job
 from dms_ray.distributed.cluster import ResourceError, worker_resources
+from dms_ray.train import runs
+from dms_ray.train.checkpoints import checkpoint_folders, newest
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +65,7 @@ def ray_batches(shard: Any, batch_size: int, seed: int, shuffle_buffer: int, ran
 
 
 class RayContext:
-    """The :class:`~dms_ray.depth.loop.TrainContext` inside a Ray Train v2 worker."""
+    """The :class:`~dms_ray.train.context.TrainContext` inside a Ray Train v2 worker."""
 
     def __init__(self, staging_root: Path) -> None:
         import ray.train
@@ -117,14 +118,11 @@ def end_killed_run(cfg: DepthConfig) -> bool:
     """After the driver was stopped (SIGTERM/SIGINT) while Ray workers trained: end the run's
     MLflow run KILLED if it is still RUNNING. Its id is read from the newest Ray checkpoint; a
     run stopped before its first checkpoint is not known here (it stays RUNNING)."""
-    if not cfg.tracking.enabled:
+    latest = newest(checkpoint_folders(checkpoint_roots(cfg)[1], META_FILE), checkpoint_step)
+    if latest is None:
         return False
-    found = [p for p in checkpoint_roots(cfg)[1].glob("checkpoint_*") if (p / META_FILE).is_file()]
-    if not found:
-        return False
-    meta = json.loads((max(found, key=checkpoint_step) / META_FILE).read_text())
-    return tracking.end_run_if_running(meta.get("mlflow_run_id"), "KILLED",
-                                       cfg.tracking.tracking_uri)
+    run_id = json.loads((latest / META_FILE).read_text()).get("mlflow_run_id")
+    return runs.end_if_running(cfg.tracking, run_id, "KILLED", cfg.tracking.tracking_uri)
 
 
 def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """Ray Train wiring of the generator job: the same :func:`~dms_ray.generator.loop.train_loop`
 on every worker of a Ray Train v2 ``TorchTrainer``.
 
-- ``ScalingConfig(num_workers, use_gpu)``, GPUs only when the cluster has them
+- ``ScalingConfig(num_workers=scaling.workers, use_gpu)``, GPUs only when the cluster has them
   (:func:`dms_ray.distributed.cluster.use_gpus`); DDP through ``ray.train.torch.prepare_model``.
 - A Ray Dataset over the shards, split across workers and read with
   ``get_dataset_shard("train")``; rank 0 validates on the unsplit ``"val"`` dataset.
@@ -33,13 +33,13 @@ from dms_ray.generator.checkpoints import checkpoint_roots, latest_of, local_che
 from dms_ray.generator.config import GeneratorJobConfig
 from dms_ray.generator.data import TrainDataError, shard_files
 from dms_ray.generator.loop import Pair, end_killed_run, prepare, run_local, train_loop
-from dms_ray.staging import new_staging_folder
+from dms_ray.train.staging import new_staging_folder
 
 log = logging.getLogger(__name__)
 
 
 class RayContext:
-    """The :class:`~dms_ray.generator.loop.TrainContext` inside a Ray Train v2 worker."""
+    """The :class:`~dms_ray.generator.loop.GeneratorContext` inside a Ray Train v2 worker."""
 
     def __init__(self, cfg: GeneratorJobConfig) -> None:
         import ray.data
@@ -146,14 +146,14 @@ def run_ray(cfg: GeneratorJobConfig) -> dict[str, Any]:
     ray.data.DataContext.get_current().enable_progress_bars = False
     # the resource rule (dms_ray.distributed.cluster): the workers leave data_cpus whole CPUs
     # free on one node for the read tasks (1 CPU each, Ray Data's default)
-    gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.num_workers,
+    gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.workers,
                                       cfg.scaling.cpus_per_worker, cfg.scaling.data_cpus)
     files = [str(f) for f in shard_files(cfg.data.shards)]
     split_col = "split"
     train_ds = (ray.data.read_parquet(files).select_columns(["left", "right", split_col])
                 .filter(expr=col(split_col) == cfg.data.train_split))
     val_ds = ray.data.read_parquet(files).filter(expr=col(split_col) == cfg.data.val_split)
-    scaling = ScalingConfig(num_workers=cfg.scaling.num_workers, use_gpu=gpu,
+    scaling = ScalingConfig(num_workers=cfg.scaling.workers, use_gpu=gpu,
                             resources_per_worker=resources)
     run_config = RunConfig(
         name=cfg.name,
@@ -162,7 +162,7 @@ def run_ray(cfg: GeneratorJobConfig) -> dict[str, Any]:
         failure_config=FailureConfig(max_failures=cfg.scaling.max_failures),
     )
     log.info("TorchTrainer: %d worker(s) x %s, %g CPU kept for the data reads, global batch "
-             "%d, up to %d restart(s) from the last checkpoint", cfg.scaling.num_workers,
+             "%d, up to %d restart(s) from the last checkpoint", cfg.scaling.workers,
              resources, cfg.scaling.data_cpus, cfg.global_batch, cfg.scaling.max_failures)
     trainer = TorchTrainer(
         ray_worker_loop,

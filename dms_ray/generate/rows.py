@@ -12,6 +12,7 @@ Stereo shard rows are decoded by :func:`dms_ray.data.shards.decode_sample` (the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ import pyarrow as pa
 from dms_ray.data.shards import StereoSample
 
 RAW_SCHEMA = pa.schema([
-    ("sample_id", pa.string()), ("views_todo", pa.string()), ("error", pa.string()),
+    ("sample_id", pa.string()), ("views_todo", pa.list_(pa.string())), ("error", pa.string()),
     ("height", pa.int32()), ("width", pa.int32()), ("left", pa.binary()), ("right", pa.binary()),
     ("disp_left", pa.binary()),
 ])
@@ -34,19 +35,19 @@ def view_row(sample_id: str, view: str, position: float, image_png: bytes, heigh
             "scheduler": scheduler, "seed": int(seed), "params_key": params_key}
 
 
-def raw_row(sample: StereoSample, views_todo: str) -> dict[str, Any]:
-    """``sample`` as raw bytes plus the comma-separated views still to generate for it."""
+def raw_row(sample: StereoSample, views_todo: Sequence[str]) -> dict[str, Any]:
+    """``sample`` as raw bytes plus the names of the views still to generate for it."""
     return {
-        "sample_id": sample.sample_id, "views_todo": views_todo, "error": "",
+        "sample_id": sample.sample_id, "views_todo": list(views_todo), "error": "",
         "height": sample.height, "width": sample.width,
         "left": sample.left.tobytes(), "right": sample.right.tobytes(),
         "disp_left": None if sample.disp_left is None else sample.disp_left.astype("<f4").tobytes(),
     }
 
 
-def error_row(sample_id: str, views_todo: str, message: str) -> dict[str, Any]:
+def error_row(sample_id: str, views_todo: Sequence[str], message: str) -> dict[str, Any]:
     """A sample that could not be decoded: travels with its message to the status table."""
-    return {"sample_id": sample_id, "views_todo": views_todo, "error": message, "height": 0,
+    return {"sample_id": sample_id, "views_todo": list(views_todo), "error": message, "height": 0,
             "width": 0, "left": b"", "right": b"", "disp_left": None}
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -119,9 +119,9 @@ class PrepareUnits:
         else:
             for sid in ids:
                 try:
-                    loaded[sid] = raw_row(self.loader(self.sources[sid]), ",".join(self.todo[sid]))
+                    loaded[sid] = raw_row(self.loader(self.sources[sid]), self.todo[sid])
                 except Exception as exc:  # a bad sample is recorded, never fatal
-                    loaded[sid] = error_row(sid, ",".join(self.todo[sid]), str(exc))
+                    loaded[sid] = error_row(sid, self.todo[sid], str(exc))
         return [loaded[sid] for sid in ids]
 
     def _from_shard(self, file: str, ids: list[str]) -> dict[str, dict[str, Any]]:
@@ -130,19 +130,19 @@ class PrepareUnits:
             table = pq.read_table(file, columns=SHARD_COLUMNS, filters=[("sample_id", "in", ids)])
             rows = table.to_pylist()
         except Exception as exc:  # pyarrow raises several types for a damaged file
-            return {sid: error_row(sid, ",".join(self.todo[sid]), f"{file}: unreadable: {exc}")
+            return {sid: error_row(sid, self.todo[sid], f"{file}: unreadable: {exc}")
                     for sid in ids}
         for row in rows:
             sid = str(row["sample_id"])
             if sid in out or sid not in self.todo:
                 continue
             try:
-                out[sid] = raw_row(decode_sample(row, with_views=False), ",".join(self.todo[sid]))
+                out[sid] = raw_row(decode_sample(row, with_views=False), self.todo[sid])
             except Exception as exc:
-                out[sid] = error_row(sid, ",".join(self.todo[sid]), str(exc))
+                out[sid] = error_row(sid, self.todo[sid], str(exc))
         for sid in ids:
             if sid not in out:
-                out[sid] = error_row(sid, ",".join(self.todo[sid]), f"{file}: sample not found")
+                out[sid] = error_row(sid, self.todo[sid], f"{file}: sample not found")
         return out
 
 
@@ -157,7 +157,8 @@ class ViewWriter:
     GPU); ``wait_s`` is the time a unit waited for that thread."""
 
     def __init__(self, cfg: GenerateConfig, picture_ids: frozenset[str], device: str | None = None,
-                 gen_id: str | None = None, threads: int = 0) -> None:
+                 gen_id: str | None = None, threads: int = 0,
+                 keys: Mapping[str, str] | None = None) -> None:
         t0 = time.perf_counter()
         import torch
 
@@ -177,14 +178,15 @@ class ViewWriter:
                                       options=cfg.sampler)
         self.specs = cfg.specs
         self.gen_id = gen_id or generator_id(cfg.model)
-        self.keys = view_keys(cfg, self.gen_id)
+        # the params key of each view: the driver's (``keys``), else computed here
+        self.keys = dict(keys) if keys is not None else view_keys(cfg, self.gen_id)
         self.picture_ids = picture_ids
         self.worker = worker_name()
         # Every sampling runs on this one thread: OpenMP keeps one thread team per calling
         # thread, so sampling from whichever thread Ray hands a call to may keep two teams, the
-        # idle one spinning on the cores the busy one needs. (Hypothesis: the job's sampling
-        # was 21 % slower than the bare loop before this change and the lazy imports, 9 %
-        # after; a direct check of this cause alone was lost in the machine's noise.)
+        # idle one spinning on the cores the busy one needs. (A hypothesis: with this thread
+        # and the lazy imports the job's sampling is 9 % slower than the bare loop, without
+        # them it was 21 %; this cause alone could not be told from the machine's noise.)
         self._sampler = ThreadPoolExecutor(1, thread_name_prefix="dms-sampler")
         self.load_s = time.perf_counter() - t0
         self.ready_at = time.time()
@@ -201,7 +203,7 @@ class ViewWriter:
                 status.append(status_row(row["sample_id"], "failed", "decode", row["error"],
                                          worker=self.worker))
             else:
-                good.append((sample_from_raw(row), row["views_todo"].split(",")))
+                good.append((sample_from_raw(row), list(row["views_todo"])))
         if good:
             status.extend(self._generate(good, clock))
         share = {k: v / max(1, len(status)) for k, v in clock.seconds.items()}

@@ -6,9 +6,9 @@ config) and ``train_state.pt`` (raw UNet weights, optimiser, EMA, grad scaler: t
 values only, read back with ``torch.load(weights_only=True)``, so a crafted file cannot run code).
 The local backend keeps them in ``OUTPUT/local/NAME/checkpoint_NNNNNNNN``, Ray Train in
 ``OUTPUT/ray/NAME/``; both are written in a staging folder beside them first
-(:mod:`dms_ray.staging`), and :func:`sweep_leftovers` removes what a killed run left there.
+(:mod:`dms_ray.train.staging`), and :func:`sweep_leftovers` removes what a killed run left there.
 
-:func:`init_unet` reads ``train.init_from`` (UNet weights only, :mod:`dms_ray.init_from`): a
+:func:`init_unet` reads ``train.init_from`` (UNet weights only, :mod:`dms_ray.train.init_from`): a
 DMS model or checkpoint folder (its ``unet/``: the weights it generates with, EMA included), a
 run's output folder (its newest checkpoint) or a weights file (a ``train_state.pt``: its raw
 UNet weights; or a UNet state dict ``.safetensors`` / ``.pt``).
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import pickle
 import shutil
 import time
 from pathlib import Path
@@ -30,8 +29,15 @@ from dms_ray.config import to_dict
 from dms_ray.generator.config import NEW_TINY, GeneratorJobConfig
 from dms_ray.generator.model import COMPONENTS, DMSModel, load_sd
 from dms_ray.generator.training import TrainState
-from dms_ray.init_from import InitFromError, json_step, load_into, newest_checkpoint, read_weights
-from dms_ray.staging import sweep_staging
+from dms_ray.train.checkpoints import (
+    checkpoint_folders,
+    load_state_file,
+    newest,
+    output_root,
+    ray_root,
+)
+from dms_ray.train.init_from import InitFromError, json_step, load_into, newest_checkpoint, read_weights
+from dms_ray.train.staging import sweep_staging
 
 log = logging.getLogger(__name__)
 
@@ -42,10 +48,6 @@ RUN_PATTERNS = ("local/*/checkpoint_*", "ray/*/checkpoint_*")
 # UNet config entries that must agree between an init_from folder and model.pretrained
 ARCH_KEYS = ("block_out_channels", "layers_per_block", "cross_attention_dim",
              "attention_head_dim", "down_block_types", "up_block_types", "out_channels")
-
-
-class UnsafeCheckpointError(ValueError):
-    """A ``train_state.pt`` holding pickled objects other than tensors and plain values."""
 
 
 def save_frozen_parts(cfg: GeneratorJobConfig) -> bool:
@@ -80,14 +82,7 @@ def restore_checkpoint(folder: Path, unet: torch.nn.Module, state: TrainState
 
     The state is unpickled with ``weights_only=True`` (tensors, containers, numbers, strings):
     anything else is refused with :class:`UnsafeCheckpointError` naming the file."""
-    path = Path(folder) / TRAIN_STATE
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UnsafeCheckpointError(
-            f"{path}: refused to load: it holds pickled objects other than tensors and plain "
-            f"values (torch.load weights_only=True: {first})") from exc
+    blob = load_state_file(Path(folder) / TRAIN_STATE)
     unet.load_state_dict(blob.pop("unet"))
     state.load_state_dict(blob)
     return json.loads((folder / TRAINER_STATE).read_text())
@@ -99,16 +94,12 @@ def read_global_step(folder: str | Path) -> int:
 
 def local_checkpoints(cfg: GeneratorJobConfig) -> list[Path]:
     """Checkpoint folders the local backend wrote for this run, oldest first."""
-    root = Path(cfg.output).expanduser().resolve() / "local" / cfg.name
-    if not root.is_dir():
-        return []
-    return sorted(p for p in root.glob("checkpoint_*") if (p / TRAINER_STATE).is_file())
+    return checkpoint_folders(checkpoint_roots(cfg)[0], TRAINER_STATE)
 
 
 def checkpoint_roots(cfg: GeneratorJobConfig) -> tuple[Path, Path]:
     """Where the local backend and Ray Train keep this run's checkpoints (and stage them)."""
-    out = Path(cfg.output).expanduser().resolve()
-    return out / "local" / cfg.name, out / "ray" / cfg.name
+    return output_root(cfg.output) / "local" / cfg.name, ray_root(cfg.output, cfg.name)
 
 
 def sweep_leftovers(cfg: GeneratorJobConfig) -> list[Path]:
@@ -118,15 +109,12 @@ def sweep_leftovers(cfg: GeneratorJobConfig) -> list[Path]:
 
 def ray_checkpoints(cfg: GeneratorJobConfig) -> list[Path]:
     """Checkpoint folders Ray Train stored for this run (``OUTPUT/ray/NAME/checkpoint_*``)."""
-    root = Path(cfg.output).expanduser().resolve() / "ray" / cfg.name
-    if not root.is_dir():
-        return []
-    return [p for p in root.glob("checkpoint_*") if (p / TRAINER_STATE).is_file()]
+    return checkpoint_folders(checkpoint_roots(cfg)[1], TRAINER_STATE)
 
 
 def latest_of(folders: list[Path]) -> Path | None:
     """The checkpoint with the highest ``global_step`` (None if there is none)."""
-    return max(folders, key=read_global_step, default=None)
+    return newest(folders, read_global_step)
 
 
 def export_model(checkpoint: str | Path, dest: str | Path, fp16: bool = True,

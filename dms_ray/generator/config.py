@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
-from dms_ray.distributed.cluster import check_scaling
 from dms_ray.generator.schedulers import SchedulerKind
 from dms_ray.tracking import TrackingConfig
+from dms_ray.train.scaling import ScalingConfig
 
 # ``model.pretrained`` values that build a fresh model instead of loading a folder
 NEW_TINY = "new:tiny"
@@ -46,7 +46,7 @@ class DataConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     """batch_size is per worker and micro-batch; the effective (global) batch is
-    ``num_workers x batch_size x grad_accum`` pairs (each pair gives both directions).
+    ``workers x batch_size x grad_accum`` pairs (each pair gives both directions).
 
     init_from: start the UNet from another DMS generator (a checkpoint or exported model
     folder, a run's output folder = its newest checkpoint, or a UNet weights file): weights
@@ -70,23 +70,6 @@ class TrainConfig:
     num_threads: int = 2
     log_every: int = 10
     init_from: str = ""  # "" = the UNet of model.pretrained
-
-
-@dataclass(frozen=True)
-class ScalingConfig:
-    """Ray Train workers. ``cpus_per_worker`` auto: up to 1 CPU each, less where the workers
-    would leave no ``data_cpus`` free on any node for the Ray Data tasks that read the shards
-    (dms_ray.distributed.cluster). ``max_failures``: times a lost worker restarts the group
-    from the last checkpoint (Ray Train's ``FailureConfig``) before the run fails."""
-
-    num_workers: int = 1
-    use_gpu: Literal["auto", "yes", "no"] = "auto"  # auto: GPUs only if the cluster has them
-    cpus_per_worker: Literal["auto"] | float = "auto"
-    data_cpus: float = 1.0  # whole CPUs kept free on one node for the Ray Data read tasks
-    max_failures: int = 2
-
-    def __post_init__(self) -> None:
-        check_scaling(self.cpus_per_worker, self.data_cpus, self.max_failures)
 
 
 @dataclass(frozen=True)
@@ -125,19 +108,19 @@ class GeneratorJobConfig:
 
     def __post_init__(self) -> None:
         t = self.train
-        if t.batch_size < 1 or t.grad_accum < 1 or self.scaling.num_workers < 1:
-            raise ValueError("train.batch_size, train.grad_accum, scaling.num_workers must be >= 1")
-        eff = self.scaling.num_workers * t.batch_size * t.grad_accum
+        if t.batch_size < 1 or t.grad_accum < 1 or self.scaling.workers < 1:
+            raise ValueError("train.batch_size, train.grad_accum, scaling.workers must be >= 1")
+        eff = self.scaling.workers * t.batch_size * t.grad_accum
         if t.effective_batch is not None and t.effective_batch != eff:
             raise ValueError(
-                f"train.effective_batch is {t.effective_batch} but scaling.num_workers "
-                f"({self.scaling.num_workers}) x train.batch_size ({t.batch_size}) x "
+                f"train.effective_batch is {t.effective_batch} but scaling.workers "
+                f"({self.scaling.workers}) x train.batch_size ({t.batch_size}) x "
                 f"train.grad_accum ({t.grad_accum}) = {eff}"
             )
 
     @property
     def global_batch(self) -> int:
-        return self.scaling.num_workers * self.train.batch_size * self.train.grad_accum
+        return self.scaling.workers * self.train.batch_size * self.train.grad_accum
 
 
 # Command-line flags of the job, each next to the config key it sets (dms_ray.cli).
@@ -149,4 +132,5 @@ FLAGS = (Flag("data.shards", "stereo shard folder(s), comma-separated", name="da
          Flag("train.init_from", "start the UNet from this generator checkpoint / model / "
               "run folder or weights file: weights only, step 0, fresh optimiser and EMA (a "
               "re-run with a checkpoint in --output resumes instead)", metavar="PATH"),
-         Flag("backend", "ray (Ray Train) or local (this process)"))
+         Flag("backend", "ray (Ray Train) or local (this process)"),
+         Flag("scaling.workers", "Ray Train workers"))

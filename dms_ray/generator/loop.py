@@ -1,7 +1,7 @@
 """The generator job's training loop, run the same way in one process or on every Ray worker.
 
 :func:`train_loop` builds the model, resumes from the context's latest checkpoint and trains to
-``train.max_steps``, validating and checkpointing on rank 0. A :class:`TrainContext` hides where
+``train.max_steps``, validating and checkpointing on rank 0. A :class:`GeneratorContext` hides where
 batches come from and where checkpoints go: :class:`LocalContext` (``backend: local``, this
 process, checkpoints in ``OUTPUT/local/NAME/checkpoint_NNNNNNNN``) here, the Ray Train worker's
 context in :mod:`dms_ray.distributed.train_generator`. Either backend resumes from the newest
@@ -10,7 +10,7 @@ checkpoint of the run (same ``name`` and ``--output``), whichever backend wrote 
 a validation at step 0 of what it loaded). Checkpoint layout:
 :mod:`dms_ray.generator.checkpoints`; checkpoints are written in a staging folder inside the
 output (``ctx.staging_root``, never the system temp dir) and renamed into place or reported to
-Ray, and removed if that fails (:mod:`dms_ray.staging`).
+Ray, and removed if that fails (:mod:`dms_ray.train.staging`).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import logging
 import shutil
 import time
 from collections.abc import Iterator
-from contextlib import AbstractContextManager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -37,9 +36,9 @@ from dms_ray.generator.batches import augment_batch, fill_indices
 from dms_ray.generator.build import build_model, check_init_from, check_model_source, step_settings
 from dms_ray.generator.checkpoints import (
     TRAINER_STATE,
+    checkpoint_roots,
     init_unet,
     latest_of,
-    local_checkpoints,
     ray_checkpoints,
     read_global_step,
     restore_checkpoint,
@@ -52,32 +51,22 @@ from dms_ray.generator.evaluation import comparison_picture, evaluate_views
 from dms_ray.generator.model import DMSModel
 from dms_ray.generator.sampler import DMSGenerator
 from dms_ray.generator.training import make_train_state, train_step
-from dms_ray.staging import commit_folder, is_staging, staging_folder
+from dms_ray.train import runs
+from dms_ray.train.context import LocalCheckpoints, TrainContext
+from dms_ray.train.context import LocalContext as BaseLocalContext
+from dms_ray.train.staging import is_staging, staging_folder
 
 log = logging.getLogger(__name__)
 
 Pair = tuple[np.ndarray, np.ndarray]  # uint8 (H, W, 3) left and right views
 
 
-class TrainContext(Protocol):
-    """Where :func:`train_loop` runs: its rank, device, data and checkpoint store."""
-
-    rank: int
-    world_size: int
-    device: torch.device
-    staging_root: Path  # rank 0 writes checkpoints in ``staging_root/.staging-<uuid>`` first
-
-    def prepare_model(self, unet: torch.nn.Module) -> torch.nn.Module:
-        """The UNet on this worker's device (DDP-wrapped when there are several workers)."""
-        ...
+class GeneratorContext(TrainContext, Protocol):
+    """Where :func:`train_loop` runs (:class:`~dms_ray.train.context.TrainContext`), plus its
+    data and the checkpoint to resume from."""
 
     def latest_checkpoint(self) -> Path | None:
         """The checkpoint folder to resume from (None: start fresh)."""
-        ...
-
-    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
-        """Hand over metrics and, on rank 0, a freshly written checkpoint folder (moved away or
-        copied: what is left of it is removed afterwards)."""
         ...
 
     def train_pairs(self, rng: np.random.Generator) -> Iterator[list[Pair]]:
@@ -94,36 +83,24 @@ class TrainContext(Protocol):
 # --------------------------------------------------------------------------------------------
 
 
-class LocalContext:
-    """Single process, checkpoints in ``OUTPUT/local/NAME``; data read into memory."""
-
-    rank = 0
-    world_size = 1
+class LocalContext(BaseLocalContext):
+    """Single process, checkpoints in ``OUTPUT/local/NAME`` (the last ``checkpoint.keep``);
+    data read into memory."""
 
     def __init__(self, cfg: GeneratorJobConfig) -> None:
         self.cfg = cfg
-        self.root = Path(cfg.output).expanduser().resolve() / "local" / cfg.name
-        self.staging_root = self.root  # same folder as the checkpoints: a rename moves them
-        self.device = torch.device("cuda" if torch.cuda.is_available()
-                                   and cfg.scaling.use_gpu != "no" else "cpu")
-
-    def prepare_model(self, unet: torch.nn.Module) -> torch.nn.Module:
-        return unet.to(self.device)
+        store = LocalCheckpoints(checkpoint_roots(cfg)[0], cfg.checkpoint.keep, TRAINER_STATE,
+                                 read_global_step)
+        super().__init__(store, torch.device("cuda" if torch.cuda.is_available()
+                                             and cfg.scaling.use_gpu != "no" else "cpu"))
+        self.root = store.root
 
     def checkpoints(self) -> list[Path]:
-        return local_checkpoints(self.cfg)
+        return self.store.all()
 
     def latest_checkpoint(self) -> Path | None:
         """The newest local checkpoint, or a newer one the Ray backend wrote for this run."""
         return latest_of(self.checkpoints() + ray_checkpoints(self.cfg))
-
-    def report(self, metrics: dict[str, float], checkpoint_dir: Path | None) -> None:
-        if checkpoint_dir is None:
-            return
-        step = read_global_step(checkpoint_dir)
-        commit_folder(checkpoint_dir, self.root / f"checkpoint_{step:08d}")  # appears atomically
-        for old in self.checkpoints()[:-self.cfg.checkpoint.keep]:
-            shutil.rmtree(old)
 
     def train_pairs(self, rng: np.random.Generator) -> Iterator[list[Pair]]:
         files = shard_files(self.cfg.data.shards)
@@ -172,31 +149,11 @@ def end_killed_run(cfg: GeneratorJobConfig) -> bool:
     """After the driver was stopped (SIGTERM/SIGINT) while Ray workers trained: end the run's
     MLflow run KILLED if it is still RUNNING. Its id is read from the newest checkpoint; a run
     stopped before its first checkpoint is not known here (it stays RUNNING)."""
-    if not cfg.tracking.enabled:
-        return False
     latest = LocalContext(cfg).latest_checkpoint()
     if latest is None:
         return False
     run_id = json.loads((latest / TRAINER_STATE).read_text()).get("mlflow_run_id")
-    return tracking.end_run_if_running(run_id, "KILLED", tracking_uri(cfg))
-
-
-def _tracking(cfg: GeneratorJobConfig, rank: int, run_id: str | None, extra: dict[str, Any]
-              ) -> AbstractContextManager[Any]:
-    """The MLflow run on rank 0 (resumed when ``run_id`` is known), else a no-op."""
-    t = cfg.tracking
-    if rank != 0 or not t.enabled:
-        return nullcontext(None)
-    uri = tracking_uri(cfg)
-    params = {**to_dict(cfg), "global_batch": cfg.global_batch, **extra}
-    return tracking.start_run(t.experiment, t.run_name or cfg.name, tracking_uri=uri,
-                              params=None if run_id else params, run_id=run_id,
-                              parent_run_id=t.parent_run_id)
-
-
-def _log_metrics(run: Any, metrics: dict[str, float], step: int) -> None:
-    if run is not None:
-        tracking.log_metrics(metrics, step=step)
+    return runs.end_if_running(cfg.tracking, run_id, "KILLED", tracking_uri(cfg))
 
 
 def validate(model: DMSModel, eval_unet: torch.nn.Module, samples: list[StereoSample],
@@ -238,7 +195,7 @@ def _micro_batches(cfg: GeneratorJobConfig, pairs: Iterator[list[Pair]],
     return mbs
 
 
-def train_loop(cfg: GeneratorJobConfig, ctx: TrainContext) -> dict[str, Any]:
+def train_loop(cfg: GeneratorJobConfig, ctx: GeneratorContext) -> dict[str, Any]:
     """Train until ``train.max_steps`` (resuming from the context's latest checkpoint)."""
     torch.set_num_threads(max(1, cfg.train.num_threads))
     device = ctx.device
@@ -280,12 +237,15 @@ def train_loop(cfg: GeneratorJobConfig, ctx: TrainContext) -> dict[str, Any]:
     window: list[float] = []
     t_window = time.time()
     last: dict[str, Any] = {"global_step": state.global_step}
-    with _tracking(cfg, ctx.rank, trainer_state.get("mlflow_run_id"), init_info) as run:
+    params = {**to_dict(cfg), "global_batch": cfg.global_batch, **init_info}
+    with runs.training_run(cfg.tracking, cfg.name, ctx.rank, trainer_state.get("mlflow_run_id"),
+                           params, tracking_uri(cfg)) as run:
+        log_metrics = runs.metric_logger(run)
         if run is not None:
             trainer_state["mlflow_run_id"] = run.info.run_id
         if init_info and cfg.val.every_steps > 0:  # the fine-tune's starting point
             vm = validate(model, eval_unet, val_set, cfg)[0] if ctx.rank == 0 else {}
-            _log_metrics(run, vm, 0)
+            log_metrics(vm, 0)
             last = {"global_step": 0.0, **vm}
             ctx.report(last, None)  # every rank: Ray Train's reports are a barrier
         while state.global_step < cfg.train.max_steps:
@@ -301,7 +261,7 @@ def train_loop(cfg: GeneratorJobConfig, ctx: TrainContext) -> dict[str, Any]:
                 if ctx.rank == 0:
                     log.info("step %d loss %.4f lr %.2e %.3f s/step", step, m["train/loss"],
                              out["lr"], dt)
-                _log_metrics(run, m, step)
+                log_metrics(m, step)
                 window, t_window = [], time.time()
             final = step == cfg.train.max_steps
             do_val = cfg.val.every_steps > 0 and (step % cfg.val.every_steps == 0 or final)
@@ -316,7 +276,7 @@ def train_loop(cfg: GeneratorJobConfig, ctx: TrainContext) -> dict[str, Any]:
             if do_val and ctx.rank == 0:
                 vm, picture = validate(model, eval_unet, val_set, cfg)
                 metrics.update(vm)
-                _log_metrics(run, vm, step)
+                log_metrics(vm, step)
                 if vm:
                     log.info("step %d validation: %s", step, ", ".join(
                         f"{k[4:]} {v:.3f}" for k, v in vm.items() if k.endswith(("psnr", "ssim"))))

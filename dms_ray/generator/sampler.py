@@ -98,7 +98,7 @@ class DMSGenerator:
     ``options`` (:class:`~dms_ray.generator.fast.SamplerOptions`) selects the fast path: a
     reduced ``precision`` or ``channels_last`` casts the model's UNet and VAE **in place** (the
     generator owns the model from then on); the latents and the scheduler step stay fp32. The
-    default options are the reference path, bit-for-bit as before.
+    default options are the reference path (fp32, no compile, untiled VAE).
     """
 
     def __init__(self, model: DMSModel, max_batch: int = 16,

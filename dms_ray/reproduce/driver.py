@@ -51,7 +51,7 @@ from dms_ray.reproduce.scenes import held_out_scenes
 from dms_ray.reproduce.sgm_middlebury import middlebury_section, sgm_section
 from dms_ray.reproduce.views_section import view_quality, warp_baselines
 
-log = logging.getLogger(__package__)  # "dms_ray.reproduce", as before the split
+log = logging.getLogger(__package__)  # "dms_ray.reproduce": one logger for the whole package
 
 # --------------------------------------------------------------------------------------------
 # the process pool

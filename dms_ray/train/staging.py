@@ -21,7 +21,7 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 STAGING_PREFIX = ".staging-"
-# what earlier versions left: ``ROOT/.checkpoint_NNNNNNNN.tmp`` (a move into place cut short)
+# the temporary name of a move into place cut short (``ROOT/.checkpoint_NNNNNNNN.tmp``): swept too
 LEGACY_PATTERN = ".checkpoint_*.tmp"
 
 
