@@ -46,7 +46,7 @@ The matching costs (census, AD, the per-view volumes, visibility) are in
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
@@ -284,6 +284,44 @@ def _features(image: np.ndarray, cost: str, window: tuple[int, int], device: tor
     return torch.from_numpy(rgb.astype(np.float32)).permute(2, 0, 1).to(device), gray
 
 
+def _checked_inputs(left: np.ndarray, right: np.ndarray, max_disp: int,
+                    views: Mapping[float, np.ndarray] | None, cost: str, p1: float | None,
+                    p2: float | None, view_cost: str
+                    ) -> tuple[dict[float, np.ndarray], int, float, float]:
+    """:func:`sgm`'s arguments checked: (views, candidates, P1, P2 with the cost's defaults)."""
+    _check_image(left, "left", None)
+    _check_image(right, "right", left.shape)
+    views = dict(views or {})
+    for s, image in views.items():
+        if not np.isfinite(float(s)) or float(s) in (0.0, 1.0):
+            raise SGMInputError(f"sgm: view position must be finite and not 0 or 1, got {s}")
+        _check_image(image, f"view at s={s}", left.shape)
+    if view_cost not in VIEW_COSTS:
+        raise SGMInputError(f"sgm: view_cost must be one of {VIEW_COSTS}, got {view_cost!r}")
+    if cost not in DEFAULT_PENALTIES:
+        raise SGMInputError(f"sgm: cost must be one of {sorted(DEFAULT_PENALTIES)}, got {cost!r}")
+    width = left.shape[1]
+    if not 1 <= int(max_disp) < width:
+        raise SGMInputError(f"sgm: max_disp must be in [1, W={width}), got {max_disp}")
+    default_p1, default_p2 = DEFAULT_PENALTIES[cost]
+    p1 = default_p1 if p1 is None else float(p1)
+    p2 = default_p2 if p2 is None else float(p2)
+    if not 0 <= p1 <= p2:
+        raise SGMInputError(f"sgm: need 0 <= p1 <= p2, got p1={p1}, p2={p2}")
+    return views, int(max_disp), p1, p2
+
+
+def _disparity_maps(disparity_from: Callable[[float], torch.Tensor], refs: list[float],
+                    compiled: bool) -> dict[float, torch.Tensor]:
+    """The disparity map with each of ``refs`` as reference. The passes are independent: the
+    compiled kernels release the GIL, so they run on parallel threads."""
+    n_workers = min(len(refs), os.cpu_count() or 1) if compiled else 1
+    if n_workers > 1:
+        with ThreadPoolExecutor(n_workers) as pool:
+            return dict(zip(refs, pool.map(disparity_from, refs), strict=True))
+    return {s: disparity_from(s) for s in refs}
+
+
 def sgm(
     left: np.ndarray,
     right: np.ndarray,
@@ -335,26 +373,7 @@ def sgm(
         float32 ``(H, W)`` disparity in pixels, NaN where the left-right check rejects.
     """
     # 1. check inputs
-    _check_image(left, "left", None)
-    _check_image(right, "right", left.shape)
-    views = dict(views or {})
-    for s, image in views.items():
-        if not np.isfinite(float(s)) or float(s) in (0.0, 1.0):
-            raise SGMInputError(f"sgm: view position must be finite and not 0 or 1, got {s}")
-        _check_image(image, f"view at s={s}", left.shape)
-    if view_cost not in VIEW_COSTS:
-        raise SGMInputError(f"sgm: view_cost must be one of {VIEW_COSTS}, got {view_cost!r}")
-    if cost not in DEFAULT_PENALTIES:
-        raise SGMInputError(f"sgm: cost must be one of {sorted(DEFAULT_PENALTIES)}, got {cost!r}")
-    width = left.shape[1]
-    if not 1 <= int(max_disp) < width:
-        raise SGMInputError(f"sgm: max_disp must be in [1, W={width}), got {max_disp}")
-    num_disp = int(max_disp)
-    default_p1, default_p2 = DEFAULT_PENALTIES[cost]
-    p1 = default_p1 if p1 is None else float(p1)
-    p2 = default_p2 if p2 is None else float(p2)
-    if not 0 <= p1 <= p2:
-        raise SGMInputError(f"sgm: need 0 <= p1 <= p2, got p1={p1}, p2={p2}")
+    views, num_disp, p1, p2 = _checked_inputs(left, right, max_disp, views, cost, p1, p2, view_cost)
     dev = torch.device(device) if device is not None else torch.device("cpu")
     compiled = _use_kernels(kernel, dev)
 
@@ -383,15 +402,9 @@ def sgm(
                                          compiled)
 
         # 3. left disparity: cost over the views (min, or visible mean), aggregation, WTA;
-        # 4. the left-right check needs every other view's own disparity map. The passes are
-        # independent: the compiled kernels release the GIL, so they run on parallel threads.
+        # 4. the left-right check needs every other view's own disparity map
         refs = [0.0] + (sorted(s for s in images if s != 0.0) if lr_check else [])
-        n_workers = min(len(refs), os.cpu_count() or 1) if compiled else 1
-        if n_workers > 1:
-            with ThreadPoolExecutor(n_workers) as pool:
-                maps = dict(zip(refs, pool.map(disparity_from, refs), strict=True))
-        else:
-            maps = {s: disparity_from(s) for s in refs}
+        maps = _disparity_maps(disparity_from, refs, compiled)
         disp = maps[0.0]
         if lr_check:
             keep = torch.zeros_like(disp, dtype=torch.bool)

@@ -101,6 +101,69 @@ def _initial_eval(net: torch.nn.Module, cfg: DepthConfig, val_examples: list[Exa
     return metrics
 
 
+def _build_training(cfg: DepthConfig, ctx: TrainContext
+                    ) -> tuple[torch.nn.Module, torch.nn.Module, StepState, torch.dtype | None]:
+    """(the network, as trained by ``ctx``, the step state: optimiser, cosine schedule, AMP
+    scaler; the autocast dtype). The same seeded initial weights on every worker."""
+    if cfg.train.num_threads:
+        torch.set_num_threads(cfg.train.num_threads)
+    with torch.random.fork_rng(devices=[]):  # seeded init, the global RNG left untouched
+        torch.manual_seed(cfg.train.seed)  # the same initial weights on every worker
+        core = build_model(cfg).to(ctx.device)
+    net = ctx.prepare_model(core)
+    opt_cls = torch.optim.AdamW if cfg.train.weight_decay else torch.optim.Adam
+    optimizer = opt_cls(core.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    scheduler = cosine_schedule(optimizer, cfg.train.max_steps, cfg.train.min_lr_ratio,
+                                cfg.train.warmup_steps)
+    amp_dtype = autocast_dtype(cfg.train.amp, ctx.device)
+    return core, net, StepState(optimizer, scheduler, make_scaler(amp_dtype, ctx.device)), amp_dtype
+
+
+def _resume_or_init(cfg: DepthConfig, core: torch.nn.Module, state: StepState,
+                    resume: Path | None, rank: int) -> dict[str, Any]:
+    """Continue from ``resume``, else load ``train.init_from`` (weights only: the optimiser and
+    step stay fresh); returns the init_from params (empty when resuming or starting fresh)."""
+    if resume is not None:
+        read_checkpoint(resume, core, state)
+        log.info("rank %d: resumed from %s at global_step %d", rank, resume, state.global_step)
+        if cfg.train.init_from and rank == 0:
+            log.warning("train.init_from=%s ignored: the output already holds a checkpoint of "
+                        "this run, which resumes (remove %s to start over)", cfg.train.init_from,
+                        cfg.output)
+        return {}
+    if not cfg.train.init_from:
+        return {}
+    init_info = init_from(core, cfg)
+    state.extra.update(init_info)  # the source, in every checkpoint's meta.json
+    log.info("rank %d: weights from %s (its step %s), starting at step 0 with a fresh "
+             "optimiser", rank, init_info["init_from.file"], init_info["init_from.step"])
+    return init_info
+
+
+def _report(cfg: DepthConfig, ctx: TrainContext, net: torch.nn.Module, state: StepState,
+            val_examples: list[Example], run: Any, log_fn: runs.MetricLogger,
+            train_metrics: dict[str, float], do_eval: bool, do_ckpt: bool) -> dict[str, Any]:
+    """An evaluation / checkpoint step: rank 0 validates (``do_eval``) and writes a checkpoint
+    (``do_ckpt``); every rank reports (on Ray Train the reports are the workers' barrier)."""
+    step = state.global_step
+    metrics: dict[str, Any] = {"global_step": float(step), **train_metrics}
+    if do_eval and ctx.rank == 0 and val_examples:
+        vm = eval_and_pictures(net, cfg, val_examples, ctx.device, step, log_images=run is not None)
+        metrics.update(vm)
+        if train_metrics:
+            log_fn({k: v for k, v in vm.items() if not k.startswith("n_")}, step)
+            log.info("step %d validation: EPE %.3f px, >3px %.2f %%", step,
+                     vm.get("epe_all", math.nan), vm.get("px3_all", math.nan))
+    if do_ckpt and ctx.rank == 0:
+        # written inside the output, removed if the write or the hand-over fails
+        root = getattr(ctx, "staging_root", None) or Path(cfg.output) / "checkpoints"
+        with staging_folder(root) as ckpt_dir:
+            ctx.report(metrics, write_checkpoint(ckpt_dir, net, state, cfg))
+    else:
+        ctx.report(metrics, None)
+    return metrics
+
+
 def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example],
         ctx: TrainContext, resume: Path | None = None) -> dict[str, Any]:
     """Train ``cfg.model`` until ``cfg.train.max_steps`` on one worker (plain torch).
@@ -117,33 +180,9 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
         the last reported metrics plus ``global_step``, ``start_step``, ``mlflow_run_id``.
     """
     rank, device = ctx.rank, ctx.device
-    # 1. model, optimiser, schedule, AMP
-    if cfg.train.num_threads:
-        torch.set_num_threads(cfg.train.num_threads)
-    with torch.random.fork_rng(devices=[]):  # seeded init, the global RNG left untouched
-        torch.manual_seed(cfg.train.seed)  # the same initial weights on every worker
-        core = build_model(cfg).to(device)
-    net = ctx.prepare_model(core)
-    opt_cls = torch.optim.AdamW if cfg.train.weight_decay else torch.optim.Adam
-    optimizer = opt_cls(core.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
-    scheduler = cosine_schedule(optimizer, cfg.train.max_steps, cfg.train.min_lr_ratio,
-                                cfg.train.warmup_steps)
-    amp_dtype = autocast_dtype(cfg.train.amp, device)
-    state = StepState(optimizer, scheduler, make_scaler(amp_dtype, device))
-    # 2. resume, else train.init_from (weights only: the optimiser and step stay fresh)
-    init_info: dict[str, Any] = {}
-    if resume is not None:
-        read_checkpoint(resume, core, state)
-        log.info("rank %d: resumed from %s at global_step %d", rank, resume, state.global_step)
-        if cfg.train.init_from and rank == 0:
-            log.warning("train.init_from=%s ignored: the output already holds a checkpoint of "
-                        "this run, which resumes (remove %s to start over)", cfg.train.init_from,
-                        cfg.output)
-    elif cfg.train.init_from:
-        init_info = init_from(core, cfg)
-        state.extra.update(init_info)  # the source, in every checkpoint's meta.json
-        log.info("rank %d: weights from %s (its step %s), starting at step 0 with a fresh "
-                 "optimiser", rank, init_info["init_from.file"], init_info["init_from.step"])
+    # 1. model, optimiser, schedule, AMP; 2. resume, else train.init_from
+    core, net, state, amp_dtype = _build_training(cfg, ctx)
+    init_info = _resume_or_init(cfg, core, state, resume, rank)
     start_step = state.global_step
     cols = view_columns(cfg.view_specs)
     rng = np.random.default_rng([cfg.train.seed, rank, start_step])
@@ -161,12 +200,7 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
         window: list[dict[str, float]] = []
         t_window = time.perf_counter()
         if state.global_step >= max_steps:  # nothing left: report the evaluation only
-            metrics = {"global_step": float(state.global_step)}
-            if rank == 0 and val_examples:
-                metrics.update(eval_and_pictures(net, cfg, val_examples, device,
-                                                 state.global_step, log_images=run is not None))
-            ctx.report(metrics, None)
-            last = metrics
+            last = _report(cfg, ctx, net, state, val_examples, run, log_fn, {}, True, False)
         elif init_info:  # the starting point of a fine-tune: its weights on this val split
             last = _initial_eval(net, cfg, val_examples, ctx, run, log_fn)
         # 3. the loop
@@ -190,24 +224,9 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
             do_eval = final or (cfg.train.eval_every > 0 and step % cfg.train.eval_every == 0)
             do_ckpt = final or (cfg.train.checkpoint_every > 0
                                 and step % cfg.train.checkpoint_every == 0)
-            if not (do_eval or do_ckpt):
-                continue
-            metrics = {"global_step": float(step), "loss": out["loss"], "lr": out["lr"]}
-            if do_eval and rank == 0 and val_examples:
-                vm = eval_and_pictures(net, cfg, val_examples, device, step,
-                                       log_images=run is not None)
-                metrics.update(vm)
-                log_fn({k: v for k, v in vm.items() if not k.startswith("n_")}, step)
-                log.info("step %d validation: EPE %.3f px, >3px %.2f %%", step,
-                         vm.get("epe_all", math.nan), vm.get("px3_all", math.nan))
-            if do_ckpt and rank == 0:
-                # written inside the output, removed if the write or the hand-over fails
-                root = getattr(ctx, "staging_root", None) or Path(cfg.output) / "checkpoints"
-                with staging_folder(root) as ckpt_dir:
-                    ctx.report(metrics, write_checkpoint(ckpt_dir, net, state, cfg))
-            else:
-                ctx.report(metrics, None)
-            last = metrics
+            if do_eval or do_ckpt:
+                last = _report(cfg, ctx, net, state, val_examples, run, log_fn,
+                               {"loss": out["loss"], "lr": out["lr"]}, do_eval, do_ckpt)
     last = {**last, "global_step": state.global_step, "start_step": start_step,
             "mlflow_run_id": state.extra.get("mlflow_run_id")}
     if rank == 0:

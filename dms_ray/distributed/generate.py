@@ -154,9 +154,41 @@ def pinned_threads() -> int:
 
 
 def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
-    from tqdm import tqdm
-
     # 1. check inputs, clean what killed runs left
+    cfg, output = _prepare_output(cfg)
+    if not ray.is_initialized():
+        ray.init(log_to_driver=False)
+    t0 = time.perf_counter()
+    # 2. list the input (a bundled sample is first written as shards beside the output)
+    ids, sources, loader, list_errors = _list_input(cfg, output)
+    n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
+    # 3. resume: keep only what is missing for these parameters
+    plan, gen_id, keys, before = _plan(cfg, output, ids, list_errors)
+    units = work_units(list(plan.todo), cfg.batch_size)
+    log.info("%d inputs: %d to do in %d unit(s), %d already written", plan.inputs, len(plan.todo),
+             len(units), len(plan.skipped))
+    # 4.-5. the Ray Data plan, run
+    status: dict[str, dict[str, Any]] = {}
+    aborted = ""
+    stages: dict[str, float] = {}
+    if units:
+        status, aborted, stages = _run_pipeline(cfg, plan, units, sources, loader, gen_id, keys,
+                                                progress, t0)
+    # 6. the account, from what is on disk
+    t_account = time.perf_counter()
+    summary, errors = account(output, plan, keys, before, status, n_inputs, aborted)
+    summary.seconds = time.perf_counter() - t0
+    summary.stages = {**stages, "account_s": time.perf_counter() - t_account}
+    write_errors(output, errors)
+    summary.write(output)
+    if cfg.tracking.enabled:
+        track(cfg, summary, output)
+    return summary
+
+
+def _prepare_output(cfg: GenerateConfig) -> tuple[GenerateConfig, Path]:
+    """The config with an absolute output folder, which exists, is cleared for ``--overwrite``
+    and holds no temporary files of killed runs."""
     if not cfg.input:
         raise ValueError("--input is required")
     if not cfg.output:
@@ -170,11 +202,13 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
     stale = remove_stale_temp_files(output)
     if stale:
         log.info("removed %d temporary file(s) left by an interrupted run", len(stale))
-    if not ray.is_initialized():
-        ray.init(log_to_driver=False)
-    t0 = time.perf_counter()
+    return cfg, output
 
-    # 2. list the input (a bundled sample is first written as shards beside the output)
+
+def _list_input(cfg: GenerateConfig, output: Path
+                ) -> tuple[list[str], dict[str, Any], Any, list[dict[str, str]]]:
+    """(sample ids, each id's source, the loader of a dataset layout's references or None, error
+    rows of unreadable shard files)."""
     in_path = Path(cfg.input)
     dataset = detect_dataset(cfg.input) if cfg.dataset == "auto" else cfg.dataset
     if dataset == "sample":
@@ -192,9 +226,13 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
         sources, loader = {r.sample_id: r for r in refs}, layouts.load_ref
     if cfg.limit:
         ids = ids[: cfg.limit]
-    n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
+    return ids, sources, loader, list_errors
 
-    # 3. resume: keep only what is missing for these parameters
+
+def _plan(cfg: GenerateConfig, output: Path, ids: list[str], list_errors: list[dict[str, str]]
+          ) -> tuple[Plan, str, dict[str, str], dict[tuple[str, str], str]]:
+    """(the plan of what is missing, the generator id, each view's params key, the views on
+    disk before this run); writes ``manifest.json`` and ``config.yaml``."""
     views_dir = output / "views"
     dupes = remove_duplicate_views(views_dir)
     if dupes:
@@ -209,61 +247,55 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
                 "steps": cfg.steps, "scheduler": cfg.scheduler, "seed": cfg.seed, "params_keys": keys}
     atomic_write_bytes(output / "manifest.json", json.dumps(manifest, indent=2).encode())
     dump_yaml(cfg, output / "config.yaml")
-    units = work_units(list(plan.todo), cfg.batch_size)
-    log.info("%d inputs: %d to do in %d unit(s), %d already written", plan.inputs, len(plan.todo),
-             len(units), len(plan.skipped))
+    return plan, gen_id, keys, before
 
-    # 4. build the Ray Data plan: one block per work unit
+
+def _run_pipeline(cfg: GenerateConfig, plan: Plan, units: list[list[str]], sources: dict[str, Any],
+                  loader: Any, gen_id: str, keys: dict[str, str], progress: bool, t0: float
+                  ) -> tuple[dict[str, dict[str, Any]], str, dict[str, float]]:
+    """Build the Ray Data plan (one block per work unit: decode tasks, then the actor pool),
+    run it and stream the status rows back: (status by sample, why the pipeline stopped early
+    or "", stage seconds)."""
+    from tqdm import tqdm
+
+    n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model))
+    threads = actor_threads(cfg, res, pinned_threads())
+    log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
+    picture_ids = frozenset(list(plan.todo)[: cfg.pictures])
+    ds = ray.data.from_items([{"unit": i} for i in range(len(units))],
+                             override_num_blocks=len(units))
+    ds = ds.map_batches(PrepareUnits(units, plan.todo, {s: sources[s] for s in plan.todo}, loader),
+                        batch_size=None, num_cpus=cfg.decode_cpus)
+    # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
+    # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready
+    # took both units of a 2-unit job and the idle second actor was released)
+    calls = calls_per_actor(len(units), n_actors)
+    ds = ds.map_batches(
+        ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads, keys),
+        batch_format="pyarrow", batch_size=None,
+        compute=ray.data.ActorPoolStrategy(
+            size=n_actors, max_concurrent_calls_per_actor=calls, max_tasks_in_flight_per_actor=calls,
+            enable_true_multi_threading=True),
+        **res,
+    )
+    # run, streaming status rows back to the driver (a unit run twice reports twice)
     status: dict[str, dict[str, Any]] = {}
     aborted = ""
-    stages: dict[str, float] = {}
-    if units:
-        n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model))
-        threads = actor_threads(cfg, res, pinned_threads())
-        log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
-        picture_ids = frozenset(list(plan.todo)[: cfg.pictures])
-        ds = ray.data.from_items([{"unit": i} for i in range(len(units))],
-                                 override_num_blocks=len(units))
-        ds = ds.map_batches(PrepareUnits(units, plan.todo, {s: sources[s] for s in plan.todo}, loader),
-                            batch_size=None, num_cpus=cfg.decode_cpus)
-        # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
-        # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready
-        # took both units of a 2-unit job and the idle second actor was released)
-        calls = calls_per_actor(len(units), n_actors)
-        ds = ds.map_batches(
-            ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads, keys),
-            batch_format="pyarrow", batch_size=None,
-            compute=ray.data.ActorPoolStrategy(
-                size=n_actors, max_concurrent_calls_per_actor=calls, max_tasks_in_flight_per_actor=calls,
-                enable_true_multi_threading=True),
-            **res,
-        )
-        # 5. run, streaming status rows back to the driver (a unit run twice reports twice)
-        bar = tqdm(total=len(plan.todo), desc="generate", unit="sample", disable=not progress)
-        started = time.time()
-        stages["plan_s"] = time.perf_counter() - t0
-        try:
-            for batch in ds.iter_batches(batch_format="pyarrow", batch_size=None):
-                for row in batch.to_pylist():
-                    if row["sample_id"] not in status:
-                        bar.update(1)
-                    status[row["sample_id"]] = row
-        except Exception as exc:  # the pipeline itself failed: account for what is on disk
-            aborted = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-            log.error("generation pipeline stopped: %s", exc)
-        bar.close()
-        stages.update(stage_seconds(status.values(), started, time.time()))
-
-    # 6. the account, from what is on disk
-    t_account = time.perf_counter()
-    summary, errors = account(output, plan, keys, before, status, n_inputs, aborted)
-    summary.seconds = time.perf_counter() - t0
-    summary.stages = {**stages, "account_s": time.perf_counter() - t_account}
-    write_errors(output, errors)
-    summary.write(output)
-    if cfg.tracking.enabled:
-        track(cfg, summary, output)
-    return summary
+    bar = tqdm(total=len(plan.todo), desc="generate", unit="sample", disable=not progress)
+    started = time.time()
+    stages = {"plan_s": time.perf_counter() - t0}
+    try:
+        for batch in ds.iter_batches(batch_format="pyarrow", batch_size=None):
+            for row in batch.to_pylist():
+                if row["sample_id"] not in status:
+                    bar.update(1)
+                status[row["sample_id"]] = row
+    except Exception as exc:  # the pipeline itself failed: account for what is on disk
+        aborted = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        log.error("generation pipeline stopped: %s", exc)
+    bar.close()
+    stages.update(stage_seconds(status.values(), started, time.time()))
+    return status, aborted, stages
 
 
 def account(output: Path, plan: Plan, keys: dict[str, str], before: dict[tuple[str, str], str],

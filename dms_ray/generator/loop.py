@@ -195,20 +195,28 @@ def _micro_batches(cfg: GeneratorJobConfig, pairs: Iterator[list[Pair]],
     return mbs
 
 
+def _init_weights(cfg: GeneratorJobConfig, ctx: GeneratorContext, model: DMSModel,
+                  latest: Path | None) -> dict[str, Any]:
+    """``train.init_from`` on a fresh start (before the EMA copies the weights): the loaded
+    source's params; a run with a checkpoint resumes and ignores it (``{}``)."""
+    if latest is None and cfg.train.init_from:
+        init_info = init_unet(model.unet, cfg)
+        log.info("rank %d: UNet weights from %s (its step %s), step 0, fresh optimiser",
+                 ctx.rank, init_info["init_from.file"], init_info["init_from.step"])
+        return init_info
+    if latest is not None and cfg.train.init_from and ctx.rank == 0:
+        log.warning("train.init_from=%s ignored: the output already holds a checkpoint of "
+                    "this run, which resumes (remove it to start over)", cfg.train.init_from)
+    return {}
+
+
 def train_loop(cfg: GeneratorJobConfig, ctx: GeneratorContext) -> dict[str, Any]:
     """Train until ``train.max_steps`` (resuming from the context's latest checkpoint)."""
     torch.set_num_threads(max(1, cfg.train.num_threads))
     device = ctx.device
     model = build_model(cfg)
     latest = ctx.latest_checkpoint()
-    init_info: dict[str, Any] = {}
-    if latest is None and cfg.train.init_from:  # before the EMA copies the weights
-        init_info = init_unet(model.unet, cfg)
-        log.info("rank %d: UNet weights from %s (its step %s), step 0, fresh optimiser",
-                 ctx.rank, init_info["init_from.file"], init_info["init_from.step"])
-    elif latest is not None and cfg.train.init_from and ctx.rank == 0:
-        log.warning("train.init_from=%s ignored: the output already holds a checkpoint of "
-                    "this run, which resumes (remove it to start over)", cfg.train.init_from)
+    init_info = _init_weights(cfg, ctx, model, latest)
     settings = step_settings(cfg, device)
     frozen_dtype = None
     if device.type == "cuda" and settings.mixed_precision != "no":
@@ -266,31 +274,42 @@ def train_loop(cfg: GeneratorJobConfig, ctx: GeneratorContext) -> dict[str, Any]
             final = step == cfg.train.max_steps
             do_val = cfg.val.every_steps > 0 and (step % cfg.val.every_steps == 0 or final)
             do_ckpt = step % cfg.checkpoint.every_steps == 0 or final
-            if not (do_val or do_ckpt):
-                continue
-            metrics: dict[str, float] = {"global_step": float(step)}
-            if state.ema is not None:
-                state.ema.copy_to(eval_unet)
-            else:
-                eval_unet.load_state_dict(model.unet.state_dict())
-            if do_val and ctx.rank == 0:
-                vm, picture = validate(model, eval_unet, val_set, cfg)
-                metrics.update(vm)
-                log_metrics(vm, step)
-                if vm:
-                    log.info("step %d validation: %s", step, ", ".join(
-                        f"{k[4:]} {v:.3f}" for k, v in vm.items() if k.endswith(("psnr", "ssim"))))
-                if run is not None and picture is not None:
-                    tracking.log_image(picture, f"val/step_{step:08d}.png")
-            if do_ckpt and ctx.rank == 0:
-                # written inside the output, removed if the write or the hand-over fails
-                with staging_folder(ctx.staging_root) as ckpt_dir:
-                    write_checkpoint(ckpt_dir, model, eval_unet, state, cfg, trainer_state)
-                    ctx.report(metrics, ckpt_dir)
-            else:
-                ctx.report(metrics, None)
-            last = metrics
+            if do_val or do_ckpt:
+                last = _report(cfg, ctx, model, eval_unet, state, val_set, trainer_state, run,
+                               log_metrics, do_val, do_ckpt)
     return last
+
+
+def _report(cfg: GeneratorJobConfig, ctx: GeneratorContext, model: DMSModel,
+            eval_unet: torch.nn.Module, state: Any, val_set: list[StereoSample],
+            trainer_state: dict[str, Any], run: Any, log_metrics: runs.MetricLogger,
+            do_val: bool, do_ckpt: bool) -> dict[str, float]:
+    """A validation / checkpoint step: the EMA (or live) weights into ``eval_unet``; rank 0
+    validates (``do_val``) and writes a checkpoint (``do_ckpt``); every rank reports (on Ray
+    Train the reports are the workers' barrier)."""
+    step = state.global_step
+    metrics: dict[str, float] = {"global_step": float(step)}
+    if state.ema is not None:
+        state.ema.copy_to(eval_unet)
+    else:
+        eval_unet.load_state_dict(model.unet.state_dict())
+    if do_val and ctx.rank == 0:
+        vm, picture = validate(model, eval_unet, val_set, cfg)
+        metrics.update(vm)
+        log_metrics(vm, step)
+        if vm:
+            log.info("step %d validation: %s", step, ", ".join(
+                f"{k[4:]} {v:.3f}" for k, v in vm.items() if k.endswith(("psnr", "ssim"))))
+        if run is not None and picture is not None:
+            tracking.log_image(picture, f"val/step_{step:08d}.png")
+    if do_ckpt and ctx.rank == 0:
+        # written inside the output, removed if the write or the hand-over fails
+        with staging_folder(ctx.staging_root) as ckpt_dir:
+            write_checkpoint(ckpt_dir, model, eval_unet, state, cfg, trainer_state)
+            ctx.report(metrics, ckpt_dir)
+    else:
+        ctx.report(metrics, None)
+    return metrics
 
 
 # --------------------------------------------------------------------------------------------
