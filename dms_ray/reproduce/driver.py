@@ -176,6 +176,150 @@ def _region_methods(scenes: Sequence[Any], generated: dict[str, dict[str, np.nda
     return {"DMS": generated, "copy": copy, "SGM warp": warped_sgm, "exact warp": warped_gt}
 
 
+def _start(cfg: ReproduceConfig, cfg_dict: dict[str, Any], work: Path, command: str,
+           resume: bool) -> tuple[Path, RunRecord]:
+    """The inputs checked before anything runs, then the work folder and the run's record."""
+    from dms_ray.generate.plan import generator_id
+    from dms_ray.tracking import git_revision
+
+    try:
+        generator_id(cfg.model)
+    except FileNotFoundError as exc:
+        raise ReproduceError(f"--model {cfg.model}: {exc}") from exc
+    work = prepare_work(work, cfg_dict, resume)
+    rec = RunRecord(command, cfg, time.strftime("%Y-%m-%d %H:%M %Z"), hardware=hardware(),
+                    git=git_revision())
+    log.info("reproduce (%s): seeds scenes=%d sampler=%d training=%s; %d workers; work %s",
+             cfg.mode, cfg.scene_seed, cfg.gen_seed, list(cfg.train_seeds), cfg.workers, work)
+    return work, rec
+
+
+def _data(cfg: ReproduceConfig, work: Path) -> tuple[list[Any], list[Any]]:
+    """The held-out scenes (exact masks) and the training rows of the stage-2 shards, which
+    are written under ``work``."""
+    from dms_ray.data.synthetic_set import write_synthetic_shards
+
+    scenes = held_out_scenes(cfg)
+    write_synthetic_shards(work / "shards", cfg.num_train_scenes, cfg.height, cfg.width,
+                           seed=cfg.scene_seed, val_fraction=0.1)
+    train_samples = [s for s in read_stereo_shards(work / "shards", with_views=False)
+                     if s.split == "train"]
+    return scenes, train_samples
+
+
+def _submit(pool: Any, job: TrainJob, cfg_dict: dict[str, Any], work: Path) -> Future:
+    """A stage-2 run: its kept result when an earlier run finished it, else submitted to the
+    pool (and kept once it finishes)."""
+    fut: Future = Future()
+    if (done := _finished(work, job.key)) is not None:
+        fut.set_result(done)
+        return fut
+    task = {"cfg": cfg_dict, "backbone": job.backbone, "source": job.source,
+            "views": list(job.views), "seed": job.seed, "steps": job.steps, "work": str(work)}
+    fut = pool.submit(train_and_evaluate, task)
+    fut.add_done_callback(lambda f: _keep(work, f))
+    return fut
+
+
+def _generate(pool: Any, cfg: ReproduceConfig, cfg_dict: dict[str, Any], work: Path,
+              scenes: Sequence[Any], train_samples: Sequence[Any], jobs: Sequence[TrainJob],
+              rec: RunRecord) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, Future]]:
+    """Generation (held-out scenes, training scenes) with the stage-2 runs submitted as
+    their inputs are ready: those needing no generator at once, the rest once the training
+    views are written. Returns the held-out scenes' views and every run's future."""
+    t0 = time.perf_counter()
+    eval_tasks = generation_tasks(cfg, [s.sample for s in scenes], EVAL_VIEWS)
+    train_tasks = generation_tasks(cfg, train_samples, TRAIN_VIEWS)
+    eval_futs = [pool.submit(generate_chunk, t) for t in eval_tasks]
+    train_futs = [pool.submit(generate_chunk, t) for t in train_tasks]
+    early = {j.key: _submit(pool, j, cfg_dict, work) for j in jobs
+             if j.source != "generated"}
+    generated_train = merge_chunks(train_tasks, [f.result() for f in train_futs])
+    write_view_shards(work / "views", generated_train, cfg)
+    late = {j.key: _submit(pool, j, cfg_dict, work) for j in jobs
+            if j.source == "generated"}
+    generated = merge_chunks(eval_tasks, [f.result() for f in eval_futs])
+    rec.seconds["generation"] = time.perf_counter() - t0
+    log.info("generated %d views in %.0f s", len(generated) * len(EVAL_VIEWS)
+             + len(generated_train) * len(TRAIN_VIEWS), rec.seconds["generation"])
+    return generated, {**early, **late}
+
+
+def _collect(futs: dict[str, Future], n_jobs: int, rec: RunRecord) -> dict[str, dict[str, Any]]:
+    """Every stage-2 run's result, in submission order; failed runs go to ``rec.failures``."""
+    results: dict[str, dict[str, Any]] = {}
+    for i, (key, fut) in enumerate(futs.items()):
+        results[key] = fut.result()
+        r = results[key]
+        if "error" in r:
+            rec.failures.append(f"{key}: {r['error']}")
+            log.error("[%d/%d] %s failed: %s", i + 1, n_jobs, key, r["error"])
+        else:
+            log.info("[%d/%d] %s: EPE all %.3f occ %.3f oof %.3f (%.0f s, %.2f s/step)",
+                     i + 1, n_jobs, key, r["metrics"]["epe_all"], r["metrics"]["epe_occ"],
+                     r["metrics"]["epe_oof"], r["seconds"], r["sec_per_step"])
+    return results
+
+
+def _plots(cfg: ReproduceConfig, figs: Path, scenes: Sequence[Any],
+           generated: dict[str, dict[str, np.ndarray]],
+           warped_sgm: dict[str, dict[str, np.ndarray]],
+           warped_gt: dict[str, dict[str, np.ndarray]], views: list[dict[str, Any]],
+           results: dict[str, dict[str, Any]], summ: dict[str, dict[str, Any]],
+           sgm_disps: dict[str, list[np.ndarray]], mid_info: dict[str, Any]) -> dict[str, Path]:
+    """Every figure, written under ``figs``; returns each one's path by name."""
+    sheet_scene = scenes[cfg.sheet_scene]
+    sid = sheet_scene.sample.sample_id
+    region_methods = _region_methods([sheet_scene], generated, warped_sgm, warped_gt)
+    return {"views": plot_view_psnr(views, figs / "view_psnr.png"),
+            "sheet": save_png(contact_sheet(sheet_scene, generated[sid], warped_sgm[sid]),
+                              figs / "contact_sheet.png"),
+            "holes": save_png(hole_sheet(sheet_scene, {k: v[sid] for k, v in
+                                                       region_methods.items()},
+                                         ("r_hat", "ll", "rr", "c")), figs / "holes.png"),
+            "ablation": plot_rows(summ, cfg.backbones, ABLATION_ROWS, figs / "ablation.png"),
+            "curves": plot_curves(results, figs / "curves.png", cfg.long_steps),
+            "rescale": plot_rows(summ, [cfg.x_backbone], RESCALE_ROWS, figs / "rescale_x.png"),
+            "sgm": save_png(disparity_sheet(sheet_scene.sample, {k: v[cfg.sheet_scene] for k, v
+                                                                 in sgm_disps.items()},
+                                            cfg.sgm_max_disp), figs / "sgm.png"),
+            "middlebury": save_png(disparity_sheet(
+                mid_info["pair"], {k.split(" (")[0]: v for k, v in mid_info["disps"].items()},
+                cfg.middlebury_max_disp, upscale=1), figs / "middlebury.png")}
+
+
+def _write_numbers(json_path: Path, cfg_dict: dict[str, Any], command: str, rec: RunRecord,
+                   sec: Sections, summ: dict[str, dict[str, Any]]) -> None:
+    """``results.json``: every section's numbers, the run's record and the paper's figures."""
+    from dms_ray.reproduce import paper
+
+    numbers = {"config": cfg_dict, "command": command, "hardware": rec.hardware,
+               "seconds": rec.seconds, "views": sec.views, "holes": sec.holes,
+               "depth": sec.results,
+               "depth_summary": {row: {m: vars(v) for m, v in ms.items()}
+                                 for row, ms in summ.items()},
+               "sgm": sec.sgm, "middlebury": sec.middlebury, "failures": rec.failures,
+               "paper": {"table2": paper.TABLE2, "carla": paper.CARLA, "table5": paper.TABLE5,
+                         "rescale": paper.RESCALE, "table6_d1": paper.TABLE6_D1}}
+    atomic_write_bytes(json_path, json.dumps(numbers, indent=2, default=float).encode())
+
+
+def _track(cfg: ReproduceConfig, cfg_dict: dict[str, Any], command: str,
+           tracking_uri: str | None, rec: RunRecord, sec: Sections, md_path: Path,
+           figs: Path) -> None:
+    """One MLflow run: the settings, every number as a metric, the page and its figures."""
+    from dms_ray import tracking
+
+    with tracking.start_run(EXPERIMENT, f"reproduce-{cfg.mode}", tracking_uri,
+                            params={**cfg_dict, "command": command}):
+        flat = list(_flat_metrics(sec.views, sec.results, sec.sgm, sec.middlebury,
+                                  rec.seconds).items())
+        for i in range(0, len(flat), 500):  # MLflow takes at most 1000 per batch
+            tracking.log_metrics(dict(flat[i:i + 500]))
+        tracking.log_artifact(md_path)
+        tracking.log_artifact(figs, "results")
+
+
 def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, command: str,
                   tracking_uri: str | None = None, track: bool = True,
                   resume: bool = False) -> dict[str, Any]:
@@ -186,71 +330,27 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
     """
     import torch
 
-    from dms_ray.data.synthetic_set import write_synthetic_shards
-    from dms_ray.generate.plan import generator_id
-    from dms_ray.tracking import git_revision
+    from dms_ray.reproduce.tables import row_summaries
 
     torch.set_num_threads(1)  # SGM and (with workers = 1) everything else: many small ops
     t_start = time.perf_counter()
-    try:  # 0. check inputs before anything runs
-        generator_id(cfg.model)
-    except FileNotFoundError as exc:
-        raise ReproduceError(f"--model {cfg.model}: {exc}") from exc
     output = Path(output).resolve()
-    work = prepare_work(Path(work).resolve(), to_dict(cfg), resume)
+    cfg_dict = to_dict(cfg)
+    # 0. check inputs before anything runs
+    work, rec = _start(cfg, cfg_dict, Path(work).resolve(), command, resume)
     figs = output / "results"
-    rec = RunRecord(command, cfg, time.strftime("%Y-%m-%d %H:%M %Z"), hardware=hardware(),
-                    git=git_revision())
-    log.info("reproduce (%s): seeds scenes=%d sampler=%d training=%s; %d workers; work %s",
-             cfg.mode, cfg.scene_seed, cfg.gen_seed, list(cfg.train_seeds), cfg.workers, work)
 
     # 1. data: held-out scenes (exact masks) and the stage-2 training shards
-    scenes = held_out_scenes(cfg)
-    write_synthetic_shards(work / "shards", cfg.num_train_scenes, cfg.height, cfg.width,
-                           seed=cfg.scene_seed, val_fraction=0.1)
-    train_samples = [s for s in read_stereo_shards(work / "shards", with_views=False)
-                     if s.split == "train"]
+    scenes, train_samples = _data(cfg, work)
     jobs = training_jobs(cfg)
-    cfg_dict = to_dict(cfg)
-    results: dict[str, dict[str, Any]] = {}
-
-    def task(job: TrainJob) -> dict[str, Any]:
-        return {"cfg": cfg_dict, "backbone": job.backbone, "source": job.source,
-                "views": list(job.views), "seed": job.seed, "steps": job.steps,
-                "work": str(work)}
-
-    def submit(pool: Any, job: TrainJob) -> Future:
-        fut: Future = Future()
-        if (done := _finished(work, job.key)) is not None:
-            fut.set_result(done)
-            return fut
-        fut = pool.submit(train_and_evaluate, task(job))
-        fut.add_done_callback(lambda f: _keep(work, f))
-        return fut
-
     reused_keys = {j.key for j in jobs if _finished(work, j.key) is not None}
-    reused = len(reused_keys)
-    if reused:
-        log.info("--resume: %d of %d stage-2 runs already finished in %s", reused, len(jobs),
-                 work / JOBS)
+    if reused_keys:
+        log.info("--resume: %d of %d stage-2 runs already finished in %s", len(reused_keys),
+                 len(jobs), work / JOBS)
 
     with make_executor(cfg.workers) as pool:
         # 2. generation (held-out scenes, training scenes) and the runs that need no generator
-        t0 = time.perf_counter()
-        eval_tasks = generation_tasks(cfg, [s.sample for s in scenes], EVAL_VIEWS)
-        train_tasks = generation_tasks(cfg, train_samples, TRAIN_VIEWS)
-        eval_futs = [pool.submit(generate_chunk, t) for t in eval_tasks]
-        train_futs = [pool.submit(generate_chunk, t) for t in train_tasks]
-        early = {j.key: submit(pool, j) for j in jobs
-                 if j.source != "generated"}
-        generated_train = merge_chunks(train_tasks, [f.result() for f in train_futs])
-        write_view_shards(work / "views", generated_train, cfg)
-        late = {j.key: submit(pool, j) for j in jobs
-                if j.source == "generated"}
-        generated = merge_chunks(eval_tasks, [f.result() for f in eval_futs])
-        rec.seconds["generation"] = time.perf_counter() - t0
-        log.info("generated %d views in %.0f s", len(generated) * len(EVAL_VIEWS)
-                 + len(generated_train) * len(TRAIN_VIEWS), rec.seconds["generation"])
+        generated, futs = _generate(pool, cfg, cfg_dict, work, scenes, train_samples, jobs, rec)
         # 3. sections 1 and 4 here while the pool trains
         t0 = time.perf_counter()
         warped_sgm, warped_gt = warp_baselines(scenes, EVAL_VIEWS, cfg.sgm_max_disp)
@@ -260,18 +360,9 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
         sgm_m, sgm_disps = sgm_section(scenes, generated, cfg.sgm_max_disp)
         rec.seconds["views + SGM sections"] = time.perf_counter() - t0
         # 4. collect the training runs
-        for i, (key, fut) in enumerate({**early, **late}.items()):
-            results[key] = fut.result()
-            r = results[key]
-            if "error" in r:
-                rec.failures.append(f"{key}: {r['error']}")
-                log.error("[%d/%d] %s failed: %s", i + 1, len(jobs), key, r["error"])
-            else:
-                log.info("[%d/%d] %s: EPE all %.3f occ %.3f oof %.3f (%.0f s, %.2f s/step)",
-                         i + 1, len(jobs), key, r["metrics"]["epe_all"], r["metrics"]["epe_occ"],
-                         r["metrics"]["epe_oof"], r["seconds"], r["sec_per_step"])
+        results = _collect(futs, len(jobs), rec)
     rec.seconds["until the last stage-2 run"] = time.perf_counter() - t_start
-    rec.reused = reused
+    rec.reused = len(reused_keys)
     rec.seconds["stage-2 runs summed over workers"] = sum(
         r["seconds"] for k, r in results.items() if k not in reused_keys)
     # 5. Middlebury timing with the pool closed (nothing else of ours running)
@@ -279,56 +370,22 @@ def run_reproduce(cfg: ReproduceConfig, output: str | Path, work: str | Path, co
     mid_m, mid_info = middlebury_section(cfg)
     rec.seconds["Middlebury"] = time.perf_counter() - t0
 
-    # 6. plots and the page
-    from dms_ray.reproduce import paper
-    from dms_ray.reproduce.tables import row_summaries
-
-    sheet_scene = scenes[cfg.sheet_scene]
-    sid = sheet_scene.sample.sample_id
+    # 6. plots, the page and results.json
     summ = row_summaries(results)
-    region_methods = _region_methods([sheet_scene], generated, warped_sgm, warped_gt)
-    plots = {"views": plot_view_psnr(views, figs / "view_psnr.png"),
-             "sheet": save_png(contact_sheet(sheet_scene, generated[sid], warped_sgm[sid]),
-                               figs / "contact_sheet.png"),
-             "holes": save_png(hole_sheet(sheet_scene, {k: v[sid] for k, v in
-                                                        region_methods.items()},
-                                          ("r_hat", "ll", "rr", "c")), figs / "holes.png"),
-             "ablation": plot_rows(summ, cfg.backbones, ABLATION_ROWS, figs / "ablation.png"),
-             "curves": plot_curves(results, figs / "curves.png", cfg.long_steps),
-             "rescale": plot_rows(summ, [cfg.x_backbone], RESCALE_ROWS, figs / "rescale_x.png"),
-             "sgm": save_png(disparity_sheet(sheet_scene.sample, {k: v[cfg.sheet_scene] for k, v
-                                                                  in sgm_disps.items()},
-                                             cfg.sgm_max_disp), figs / "sgm.png"),
-             "middlebury": save_png(disparity_sheet(
-                 mid_info["pair"], {k.split(" (")[0]: v for k, v in mid_info["disps"].items()},
-                 cfg.middlebury_max_disp, upscale=1), figs / "middlebury.png")}
+    plots = _plots(cfg, figs, scenes, generated, warped_sgm, warped_gt, views, results, summ,
+                   sgm_disps, mid_info)
     rel = {k: os.path.relpath(v, output) for k, v in plots.items()}
     rec.seconds["total"] = time.perf_counter() - t_start
-    page = render_page(rec, Sections(views, holes, results, sgm_m, mid_m, mid_info), rel)
+    sec = Sections(views, holes, results, sgm_m, mid_m, mid_info)
     md_path = output / "RESULTS.md"
-    atomic_write_bytes(md_path, page.encode())
-    numbers = {"config": cfg_dict, "command": command, "hardware": rec.hardware,
-               "seconds": rec.seconds, "views": views, "holes": holes, "depth": results,
-               "depth_summary": {row: {m: vars(v) for m, v in ms.items()}
-                                 for row, ms in summ.items()},
-               "sgm": sgm_m, "middlebury": mid_m, "failures": rec.failures,
-               "paper": {"table2": paper.TABLE2, "carla": paper.CARLA, "table5": paper.TABLE5,
-                         "rescale": paper.RESCALE, "table6_d1": paper.TABLE6_D1}}
+    atomic_write_bytes(md_path, render_page(rec, sec, rel).encode())
     json_path = figs / "results.json"
-    atomic_write_bytes(json_path, json.dumps(numbers, indent=2, default=float).encode())
+    _write_numbers(json_path, cfg_dict, command, rec, sec, summ)
     log.info("wrote %s (%.1f min)", md_path, rec.seconds["total"] / 60)
 
     # 7. MLflow
     if track:
-        from dms_ray import tracking
-
-        with tracking.start_run(EXPERIMENT, f"reproduce-{cfg.mode}", tracking_uri,
-                                params={**cfg_dict, "command": command}):
-            flat = list(_flat_metrics(views, results, sgm_m, mid_m, rec.seconds).items())
-            for i in range(0, len(flat), 500):  # MLflow takes at most 1000 per batch
-                tracking.log_metrics(dict(flat[i:i + 500]))
-            tracking.log_artifact(md_path)
-            tracking.log_artifact(figs, "results")
+        _track(cfg, cfg_dict, command, tracking_uri, rec, sec, md_path, figs)
     return {"results_md": str(md_path), "results_json": str(json_path),
             "failures": rec.failures, "seconds": rec.seconds}
 

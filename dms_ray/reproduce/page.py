@@ -15,6 +15,7 @@ import numpy as np
 
 from dms_ray.reproduce import tables as T
 from dms_ray.reproduce.config import ABLATION_ROWS, RESCALE_ROWS, SECTIONS, ReproduceConfig
+from dms_ray.reproduce.stats import Summary
 
 
 def hardware() -> dict[str, str]:
@@ -122,13 +123,10 @@ def _header(rec: RunRecord) -> list[str]:
     return out
 
 
-def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
-    """RESULTS.md from the run's numbers."""
-    cfg = rec.cfg
-    summ = T.row_summaries(sec.results)
-    out = _header(rec)
-    # --- claims
-    out += [SECTIONS["verdicts"], ""]
+def _claims(cfg: ReproduceConfig, sec: Sections,
+            summ: dict[str, dict[str, Summary]]) -> list[str]:
+    """The claims, each computed from the tables below."""
+    out = [SECTIONS["verdicts"], ""]
     out.append("Computed from the tables below. A stage-2 trend **holds** only when Welch's 95 % "
                "interval of the difference of the seed means excludes 0; **noise** (within "
                "noise) when it does not; **reversed** when the error rises beyond the noise; "
@@ -142,8 +140,12 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
                                      cfg.long_steps, summ)
               + T.sgm_claims(sec.sgm) + [middlebury_claim(sec.middlebury)])
     out += [f"- {c}" for c in claims] + [""]
-    # --- 1. views
-    out += [SECTIONS["views"], ""]
+    return out
+
+
+def _views_and_holes(sec: Sections, plots: dict[str, str]) -> list[str]:
+    """Sections 1 (whole generated views) and 1b (seen pixels and holes)."""
+    out = [SECTIONS["views"], ""]
     out.append(T.views_table(sec.views))
     out.append("PSNR in dB, SSIM 7×7 (`dms_ray.generator.evaluation`), whole images. Ground "
                "truth: the real right / left image for r̂ / l̂, the rendered view otherwise. copy "
@@ -163,8 +165,13 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
                "grey levels (0–255). A warp can only copy what the source sees: its holes are "
                "filled from the background along the row.")
     out += ["", f"![holes]({plots['holes']})", ""]
-    # --- 2. ablation
-    out += [SECTIONS["ablation"], ""]
+    return out
+
+
+def _ablation(cfg: ReproduceConfig, summ: dict[str, dict[str, Summary]],
+              plots: dict[str, str]) -> list[str]:
+    """Section 2: stage 2 with views added, and whether the r-only baseline converged."""
+    out = [SECTIONS["ablation"], ""]
     out.append("Relative change of each row against the r-only row, with the seed verdict, "
                "beside the paper's Table 5 (PASMnet):")
     out.append("")
@@ -196,8 +203,13 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
     out += [f"![r-only training curves]({plots['curves']})", "",
             "Validation EPE (the training shards' val rows) along each r-only run; dashed: the "
             "longer runs.", ""]
-    # --- 3. rescale
-    out += [SECTIONS["rescale"], ""]
+    return out
+
+
+def _rescale(cfg: ReproduceConfig, summ: dict[str, dict[str, Summary]],
+             plots: dict[str, str]) -> list[str]:
+    """Section 3: stage 2 with views at s = 1/X added."""
+    out = [SECTIONS["rescale"], ""]
     out.append(T.trend_table(summ, [cfg.x_backbone], RESCALE_ROWS, T.rescale_columns()))
     out.append("The paper's column is its KITTI 2015 val table (PASMnet; its >3px columns are "
                "D1 there).")
@@ -206,8 +218,12 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
         out += [f"**{cfg.x_backbone} · {src}** (mean ± std over seeds)", "",
                 T.runs_table(summ, cfg.x_backbone, src, RESCALE_ROWS)]
     out += [f"![rescale X]({plots['rescale']})", ""]
-    # --- 4. sgm
-    out += [SECTIONS["sgm"], ""]
+    return out
+
+
+def _sgm_and_middlebury(cfg: ReproduceConfig, sec: Sections, plots: dict[str, str]) -> list[str]:
+    """Sections 4 (SGM with the views) and 5 (Middlebury against OpenCV)."""
+    out = [SECTIONS["sgm"], ""]
     out.append(T.sgm_table(sec.sgm))
     out.append(f"Census SGM, {cfg.sgm_max_disp} candidates, 8 paths, multi-view left-right "
                "check (`dms_ray.baselines.sgm`). Two ways to combine the views' matching costs: the "
@@ -231,8 +247,12 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
                          T.num(v["epe_filled"], 3), T.num(v["px3_filled"]),
                          T.num(v["d1_filled"])] for k, v in sec.middlebury.items()]))
     out += [f"![Middlebury]({plots['middlebury']})", ""]
-    # --- notes
-    out += [SECTIONS["notes"], ""]
+    return out
+
+
+def _notes(cfg: ReproduceConfig) -> list[str]:
+    """The notes on scale and provenance."""
+    out = [SECTIONS["notes"], ""]
     out += [
         f"- Scale: {cfg.height}x{cfg.width} synthetic scenes and tiny networks on CPU, not "
         "KITTI / SceneFlow with Stable Diffusion 2 on GPUs; absolute numbers are not "
@@ -246,4 +266,18 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
         "project's implementations. The paper's figures are copied into "
         "`dms_ray/reproduce/paper.py` from its tables.",
     ]
+    return out
+
+
+def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
+    """RESULTS.md from the run's numbers."""
+    cfg = rec.cfg
+    summ = T.row_summaries(sec.results)
+    out = _header(rec)
+    out += _claims(cfg, sec, summ)
+    out += _views_and_holes(sec, plots)
+    out += _ablation(cfg, summ, plots)
+    out += _rescale(cfg, summ, plots)
+    out += _sgm_and_middlebury(cfg, sec, plots)
+    out += _notes(cfg)
     return "\n".join(out) + "\n"
