@@ -18,7 +18,7 @@ from ray.tune import Callback
 
 from dms_ray.config import replace, to_dict
 from dms_ray.data.views_io import MissingViewError
-from dms_ray.sweep.config import GENERATED, ORACLE, SweepConfig, SweepError, base_depth_config
+from dms_ray.sweep.config import GENERATED, ORACLE, SweepConfig, SweepError, Variant, base_depth_config
 from dms_ray.sweep.resources import asha_scheduler, max_concurrent, trial_footprint, trial_use_gpu
 from dms_ray.sweep.space import check_params, param_space, trial_label, variants, varying_keys
 from dms_ray.sweep.trial import (
@@ -137,9 +137,6 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
     """Run the sweep (the plan: :mod:`dms_ray.sweep`); trial failures never raise (they are
     :attr:`SweepResult.failures`), a bad setup does. MLflow: ``cfg.tracking`` (``tracking_uri``
     None: ``$MLFLOW_TRACKING_URI``, else SQLite under ``./runs``)."""
-    import ray
-    from ray import tune
-
     from dms_ray import tracking
     from dms_ray.config import dump_yaml
 
@@ -161,44 +158,12 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
                     "runs); sweep space.seeds instead", cfg.num_samples)
 
     # 2. views: checked (and generated) before anything starts
-    needed = needed_views(rows)
-    missing = check_views(stereo, views, needed, base.data.train_split)
-    if missing and generate_missing:
-        if views == ORACLE:
-            raise SweepError(missing_view_message(stereo, views, missing, {}) +
-                             "; oracle views cannot be generated")
-        generate_missing_views(cfg, stereo, Path(views), missing, uri)
-        missing = check_views(stereo, views, needed, base.data.train_split)
-    if missing:
-        from dms_ray.data.views_io import available_positions
-
-        have = available_positions(views) if views != ORACLE else {}
-        raise MissingViewError(missing_view_message(stereo, views, missing, have))
+    generators = _checked_views(cfg, base, stereo, views, rows, uri, generate_missing)
     view_source = ORACLE if views == ORACLE else GENERATED
-    generators = generator_by_view(views, needed)
     generator = ",".join(sorted({g for v in generators.values() for g in v.split(",")})) or "none"
 
     # 3. Ray, resources
-    if not ray.is_initialized():
-        ray.init(log_to_driver=False)
-    cluster = ray.cluster_resources()
-    gpu = trial_use_gpu(base.scaling, cluster)
-    mode = "inprocess" if base.scaling.workers == 1 and not gpu else "train"
-    if mode == "train":  # the trial's TorchTrainer workers must fit the nodes (else: a hang)
-        from dms_ray.distributed.cluster import worker_resources
-
-        try:
-            # the trial's own driver (resources.driver_cpus) sits beside its workers too
-            _, per_worker = worker_resources(
-                base.scaling.use_gpu, base.scaling.workers, base.scaling.cpus_per_worker,
-                base.scaling.data_cpus, beside_cpus=cfg.resources.driver_cpus)
-        except ValueError as exc:
-            raise SweepError(f"scaling per trial: {exc}") from exc
-        # every trial's trainer asks for what was checked here (auto resolved once)
-        base = replace(base, **{"scaling.cpus_per_worker": per_worker["CPU"]})
-    request, trial_cpus, trial_gpus = trial_footprint(mode, cfg.resources, base.scaling, gpu)
-    concurrent = max_concurrent(cluster, trial_cpus, trial_gpus, cfg.resources.reserve_cpus,
-                                cfg.resources.max_concurrent)
+    base, mode, request, concurrent = _trial_resources(cfg, base)
     scheduler = asha_scheduler(cfg.scheduler, base, len(train_ids)) if cfg.scheduler.asha else None
     space = param_space(cfg, rows, backbones)
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -229,43 +194,114 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
             "variants": {r.label: {"use": list(r.use), "order": r.order} for r in rows},
         }
         failures = FailureLog()
-        tuner = tune.Tuner(
-            tune.with_resources(tune.with_parameters(sweep_trial, context=constants), request),
-            param_space=space,
-            tune_config=tune.TuneConfig(
-                metric=cfg.scheduler.metric, mode=cfg.scheduler.mode,
-                num_samples=cfg.num_samples,
-                scheduler=scheduler,
-                # the max_concurrent_trials limit: Tune ignores TuneConfig's when given a
-                # search algorithm, so the (seeded) variant generator carries it
-                search_alg=tune.search.BasicVariantGenerator(random_state=cfg.seed,
-                                                             max_concurrent=concurrent),
-                trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
-            ),
-            run_config=tune.RunConfig(
-                name=cfg.name, storage_path=str(run_dir / "tune"), callbacks=[failures],
-                failure_config=tune.FailureConfig(max_failures=cfg.max_failures), verbose=1,
-            ),
-        )
-        grid = tuner.fit()
+        grid = _tuner(cfg, constants, request, space, scheduler, concurrent, run_dir,
+                      failures).fit()
 
         # 5. close what a killed worker left open, list failures, compare
-        trials = collect_outcomes(grid, failures, uri, cfg.tracking.experiment, parent_id,
-                                  constants["varying"], run_dir / "trials", cfg.scheduler.metric)
-        tracking.log_metrics({"trials": len(trials),
-                              "trials_finished": sum(t.status == "finished" for t in trials),
-                              "trials_failed": sum(t.status == "failed" for t in trials)})
-        result = SweepResult(cfg.name, cfg.tracking.experiment, uri, parent_id, str(run_dir),
-                             trials, 0.0)
-        summary = {"parent_run_id": parent_id, "tracking_uri": uri, "data": str(stereo),
-                   "views": views, "trials": [dataclasses.asdict(t) for t in trials]}
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        tracking.log_artifact(run_dir / "summary.json")
-        tracking.log_artifact(run_dir / "sweep.yaml")
-        if (cfg.compare if compare is None else compare) and result.finished:
-            result.compare_markdown = compare_sweep(cfg.tracking.experiment, uri, parent_id,
-                                                    run_dir / "compare")
+        result = _sweep_result(cfg, grid, failures, constants, run_dir, stereo, views,
+                               cfg.compare if compare is None else compare)
     result.wall_s = time.perf_counter() - t0
+    return result
+
+
+def _checked_views(cfg: SweepConfig, base: Any, stereo: Path, views: str, rows: Sequence[Variant],
+                   uri: str, generate_missing: bool) -> dict[str, str]:
+    """Check that every view the rows need is there (generating the missing ones if asked,
+    else raising :class:`MissingViewError`); the generator id of each needed view."""
+    needed = needed_views(rows)
+    missing = check_views(stereo, views, needed, base.data.train_split)
+    if missing and generate_missing:
+        if views == ORACLE:
+            raise SweepError(missing_view_message(stereo, views, missing, {}) +
+                             "; oracle views cannot be generated")
+        generate_missing_views(cfg, stereo, Path(views), missing, uri)
+        missing = check_views(stereo, views, needed, base.data.train_split)
+    if missing:
+        from dms_ray.data.views_io import available_positions
+
+        have = available_positions(views) if views != ORACLE else {}
+        raise MissingViewError(missing_view_message(stereo, views, missing, have))
+    return generator_by_view(views, needed)
+
+
+def _trial_resources(cfg: SweepConfig, base: Any) -> tuple[Any, str, dict[str, float], int]:
+    """Start Ray (if not yet) and size the trials: the base config (``scaling.cpus_per_worker``
+    resolved for ``train`` trials), the trial mode, its Tune resource request and how many
+    trials run at once."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(log_to_driver=False)
+    cluster = ray.cluster_resources()
+    gpu = trial_use_gpu(base.scaling, cluster)
+    mode = "inprocess" if base.scaling.workers == 1 and not gpu else "train"
+    if mode == "train":  # the trial's TorchTrainer workers must fit the nodes (else: a hang)
+        from dms_ray.distributed.cluster import worker_resources
+
+        try:
+            # the trial's own driver (resources.driver_cpus) sits beside its workers too
+            _, per_worker = worker_resources(
+                base.scaling.use_gpu, base.scaling.workers, base.scaling.cpus_per_worker,
+                base.scaling.data_cpus, beside_cpus=cfg.resources.driver_cpus)
+        except ValueError as exc:
+            raise SweepError(f"scaling per trial: {exc}") from exc
+        # every trial's trainer asks for what was checked here (auto resolved once)
+        base = replace(base, **{"scaling.cpus_per_worker": per_worker["CPU"]})
+    request, trial_cpus, trial_gpus = trial_footprint(mode, cfg.resources, base.scaling, gpu)
+    concurrent = max_concurrent(cluster, trial_cpus, trial_gpus, cfg.resources.reserve_cpus,
+                                cfg.resources.max_concurrent)
+    return base, mode, request, concurrent
+
+
+def _tuner(cfg: SweepConfig, constants: dict[str, Any], request: dict[str, float],
+           space: dict[str, Any], scheduler: Any, concurrent: int, run_dir: Path,
+           failures: FailureLog) -> Any:
+    """The Tune ``Tuner`` of the sweep: :func:`sweep_trial` bound to ``constants``."""
+    from ray import tune
+
+    return tune.Tuner(
+        tune.with_resources(tune.with_parameters(sweep_trial, context=constants), request),
+        param_space=space,
+        tune_config=tune.TuneConfig(
+            metric=cfg.scheduler.metric, mode=cfg.scheduler.mode,
+            num_samples=cfg.num_samples,
+            scheduler=scheduler,
+            # the max_concurrent_trials limit: Tune ignores TuneConfig's when given a
+            # search algorithm, so the (seeded) variant generator carries it
+            search_alg=tune.search.BasicVariantGenerator(random_state=cfg.seed,
+                                                         max_concurrent=concurrent),
+            trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
+        ),
+        run_config=tune.RunConfig(
+            name=cfg.name, storage_path=str(run_dir / "tune"), callbacks=[failures],
+            failure_config=tune.FailureConfig(max_failures=cfg.max_failures), verbose=1,
+        ),
+    )
+
+
+def _sweep_result(cfg: SweepConfig, grid: Any, failures: FailureLog, constants: dict[str, Any],
+                  run_dir: Path, stereo: Path, views: str, compare: bool) -> SweepResult:
+    """The outcomes of a fitted sweep (``constants``: the trials' context), logged to the
+    active parent run with ``summary.json``, ``sweep.yaml`` and, if ``compare``, the compare
+    table."""
+    from dms_ray import tracking
+
+    uri, parent_id = constants["tracking_uri"], constants["parent_run_id"]
+    trials = collect_outcomes(grid, failures, uri, cfg.tracking.experiment, parent_id,
+                              constants["varying"], run_dir / "trials", cfg.scheduler.metric)
+    tracking.log_metrics({"trials": len(trials),
+                          "trials_finished": sum(t.status == "finished" for t in trials),
+                          "trials_failed": sum(t.status == "failed" for t in trials)})
+    result = SweepResult(cfg.name, cfg.tracking.experiment, uri, parent_id, str(run_dir),
+                         trials, 0.0)
+    summary = {"parent_run_id": parent_id, "tracking_uri": uri, "data": str(stereo),
+               "views": views, "trials": [dataclasses.asdict(t) for t in trials]}
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    tracking.log_artifact(run_dir / "summary.json")
+    tracking.log_artifact(run_dir / "sweep.yaml")
+    if compare and result.finished:
+        result.compare_markdown = compare_sweep(cfg.tracking.experiment, uri, parent_id,
+                                                run_dir / "compare")
     return result
 
 

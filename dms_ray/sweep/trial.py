@@ -28,7 +28,7 @@ from dms_ray.data.views_io import MissingViewError
 from dms_ray.depth.backbones.common import BackboneError
 from dms_ray.depth.data import DepthDataError, TrainingInputError
 from dms_ray.sweep.config import SweepError
-from dms_ray.sweep.space import trial_settings
+from dms_ray.sweep.space import TrialSettings, trial_settings
 
 log = logging.getLogger(__name__)
 
@@ -131,21 +131,12 @@ def sweep_trial(config: dict[str, Any], context: dict[str, Any]) -> None:
     A retry of the same trial continues its checkpoints and its MLflow run; a
     :data:`DETERMINISTIC` failure ends the trial failed without a retry (module docstring).
     """
-    import torch
-    from ray import tune
-
+    import dms_ray.depth.loop  # noqa: F401  the trainers, imported before the trial's run:
+    import dms_ray.distributed.train_depth  # noqa: F401  an import error goes to Tune's retries
     from dms_ray import tracking
-    from dms_ray.depth.loop import train_depth_inprocess
-    from dms_ray.distributed.train_depth import train_depth
 
     ctx = context
-    if ctx["mode"] == "inprocess":
-        torch.set_num_threads(int(ctx["threads"]))
-    trial_id = tune.get_context().get_trial_id()
-    trial_dir = Path(ctx["trials_root"]) / trial_id
-    trial_dir.mkdir(parents=True, exist_ok=True)
-    with open(trial_dir / ATTEMPTS_FILE, "a") as f:
-        f.write(f"{time.time():.3f} pid {os.getpid()}\n")
+    trial_id, trial_dir = _start_attempt(ctx)
     setup_error: BaseException | None = None
     try:
         settings = trial_settings(config, ctx, trial_dir)
@@ -168,25 +159,7 @@ def sweep_trial(config: dict[str, Any], context: dict[str, Any]) -> None:
         try:
             if setup_error is not None:
                 raise setup_error
-            if ":" in settings.backbone:  # a plug-in: import it here, before any worker starts
-                from dms_ray.depth.backbones.registry import resolve_plugin
-
-                resolve_plugin(settings.backbone)
-            if ctx["mode"] == "inprocess":
-                def report(metrics: dict[str, float], ckpt: Path | None) -> None:
-                    step = int(metrics.get("global_step", 0))
-                    log_step(uri, run_id, numeric_metrics(metrics), step)
-                    best.update(metrics, None if ckpt is None else _copy_tree(ckpt))
-                    if metric in metrics:  # one Tune result per evaluation
-                        tune.report({**numeric_metrics(metrics), "global_step": step})
-
-                result = train_depth_inprocess(settings.cfg, report=report)
-            else:
-                from ray.tune.integration.ray_train import TuneReportCallback
-
-                callback = MlflowTrainCallback(uri, run_id, str(best.folder), metric,
-                                               ctx["metric_mode"])
-                result = train_depth(settings.cfg, callbacks=[TuneReportCallback(), callback])
+            result = _train(settings, ctx, run_id, best)
         except SystemExit:  # Tune stopped the trial (ASHA, or max_t at its last result)
             import mlflow
 
@@ -194,18 +167,70 @@ def sweep_trial(config: dict[str, Any], context: dict[str, Any]) -> None:
             mlflow.end_run("KILLED")  # the driver decides: completed or stopped early
             raise
         except DETERMINISTIC as exc:  # a retry would fail the same way: end failed, no retry
-            import mlflow
-
-            error = f"{type(exc).__name__}: {exc}"
-            log.error("trial %s failed (not retried): %s", trial_id, error)
-            mlflow.set_tags({"sweep.status": "failed", "sweep.error": error[:5000]})
-            mlflow.end_run("FAILED")
-            # Tune wants the metric in every result: NaN, which ASHA's cutoffs ignore
-            tune.report({metric: math.nan, FAILED_METRIC: 1.0})
+            _end_failed(trial_id, exc, metric)
             return
         log_outputs(mlflow_client(uri), run_id, trial_dir, metric)
         if result.get("global_step") is not None:
             log.info("trial %s done at step %s", trial_id, result["global_step"])
+
+
+def _start_attempt(ctx: Mapping[str, Any]) -> tuple[str, Path]:
+    """Set up this attempt's process (torch threads of an ``inprocess`` trial) and its trial
+    folder, one more line in its ``attempts``; the trial id and folder."""
+    import torch
+    from ray import tune
+
+    if ctx["mode"] == "inprocess":
+        torch.set_num_threads(int(ctx["threads"]))
+    trial_id = tune.get_context().get_trial_id()
+    trial_dir = Path(ctx["trials_root"]) / trial_id
+    trial_dir.mkdir(parents=True, exist_ok=True)
+    with open(trial_dir / ATTEMPTS_FILE, "a") as f:
+        f.write(f"{time.time():.3f} pid {os.getpid()}\n")
+    return trial_id, trial_dir
+
+
+def _train(settings: TrialSettings, ctx: Mapping[str, Any], run_id: str,
+           best: BestCheckpoint) -> dict[str, Any]:
+    """Train the trial (``settings``: :func:`trial_settings`) in its mode, its metrics logged
+    to the run ``run_id`` and its best checkpoint kept in ``best``; the training's result."""
+    from ray import tune
+
+    from dms_ray.depth.loop import train_depth_inprocess
+    from dms_ray.distributed.train_depth import train_depth
+
+    uri, metric = ctx["tracking_uri"], ctx["metric"]
+    if ":" in settings.backbone:  # a plug-in: import it here, before any worker starts
+        from dms_ray.depth.backbones.registry import resolve_plugin
+
+        resolve_plugin(settings.backbone)
+    if ctx["mode"] == "inprocess":
+        def report(metrics: dict[str, float], ckpt: Path | None) -> None:
+            step = int(metrics.get("global_step", 0))
+            log_step(uri, run_id, numeric_metrics(metrics), step)
+            best.update(metrics, None if ckpt is None else _copy_tree(ckpt))
+            if metric in metrics:  # one Tune result per evaluation
+                tune.report({**numeric_metrics(metrics), "global_step": step})
+
+        return train_depth_inprocess(settings.cfg, report=report)
+    from ray.tune.integration.ray_train import TuneReportCallback
+
+    callback = MlflowTrainCallback(uri, run_id, str(best.folder), metric, ctx["metric_mode"])
+    return train_depth(settings.cfg, callbacks=[TuneReportCallback(), callback])
+
+
+def _end_failed(trial_id: str, exc: BaseException, metric: str) -> None:
+    """End the active (trial) run failed by ``exc``, tagged with its error, and give Tune the
+    trial's one result: ``metric`` NaN and :data:`FAILED_METRIC`."""
+    import mlflow
+    from ray import tune
+
+    error = f"{type(exc).__name__}: {exc}"
+    log.error("trial %s failed (not retried): %s", trial_id, error)
+    mlflow.set_tags({"sweep.status": "failed", "sweep.error": error[:5000]})
+    mlflow.end_run("FAILED")
+    # Tune wants the metric in every result: NaN, which ASHA's cutoffs ignore
+    tune.report({metric: math.nan, FAILED_METRIC: 1.0})
 
 
 def mlflow_client(tracking_uri: str) -> Any:
