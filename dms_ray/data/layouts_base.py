@@ -12,7 +12,7 @@ import logging
 import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import ClassVar
 
 import numpy as np
@@ -193,7 +193,14 @@ def read_split_file(path: str | Path) -> list[list[str]]:
         lines = path.read_text().splitlines()
     except OSError as exc:
         raise LayoutError(f"{path}: cannot read split file: {exc}") from exc
-    return [ln.split() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    rows = [ln.split() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+    for row in rows:  # an entry names files under the dataset root: it must stay there
+        entry = row[0]
+        if (entry.startswith(("/", "\\")) or ".." in PurePosixPath(entry.replace("\\", "/")).parts
+                or not entry.isprintable()):
+            raise LayoutError(f"{path}: split entry {ascii(entry)} leaves the dataset root "
+                              f"(absolute, '..' or a control character): refused")
+    return rows
 
 
 # --------------------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ from dms_ray.data.codec import (
     disp_to_bytes,
     encode_png,
 )
+from dms_ray.data.sample_ids import check_sample_id
 
 # the optional evaluation ground truth of a stereo row (see the module docstring)
 EVAL_GT_COLUMNS = ("mask_occ", "mask_oof", "depth_gt", "focal_baseline")
@@ -257,8 +258,10 @@ class StereoSample:
 
 
 def encode_sample(sample: StereoSample) -> dict[str, Any]:
+    """A shard row of ``sample``; its id must be usable (:func:`check_sample_id`: a
+    :class:`~dms_ray.data.sample_ids.SampleIdError`, a ``ValueError``, otherwise)."""
     row: dict[str, Any] = {
-        "sample_id": sample.sample_id,
+        "sample_id": check_sample_id(sample.sample_id),
         "left": encode_png(sample.left),
         "right": encode_png(sample.right),
         "height": sample.height,

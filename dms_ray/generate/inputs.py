@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from dms_ray.data.sample_ids import SampleIdError, check_sample_id
 from dms_ray.data.shards import ShardError, part_files
 
 LAYOUT_NAMES = "kitti2012, kitti2015, kitti_raw, flyingthings3d, sintel, middlebury2014"
@@ -37,7 +38,7 @@ def detect_dataset(input_path: str) -> str:
 
 def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[str, str]]]:
     """Each sample's shard file (sample_id -> path), the sample ids in file order, and one error
-    row per unreadable file."""
+    row per unreadable file and per unusable id (``dms_ray.data.sample_ids``)."""
     sources: dict[str, str] = {}
     ids: list[str] = []
     errors: list[dict[str, str]] = []
@@ -49,8 +50,14 @@ def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[s
             errors.append({"sample_id": str(f), "stage": "read",
                            "message": f"{f}: unreadable Parquet shard: {exc}"})
             continue
-        ids.extend(found)
-        sources.update((sid, str(f)) for sid in found)
+        for sid in found:
+            try:
+                check_sample_id(sid, str(f))
+            except SampleIdError as exc:  # an error row (escaped id), the rest go on
+                errors.append({"sample_id": ascii(sid), "stage": "read", "message": str(exc)})
+                continue
+            ids.append(sid)
+            sources[sid] = str(f)
     if not files:
         raise ShardError(f"{path}: no .parquet shard files")
     return sources, ids, errors

@@ -34,6 +34,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dms_ray.data.codec import encode_png
+from dms_ray.data.sample_ids import id_relpath, inside
 from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample
 from dms_ray.generate.outputs import TIMING_FIELDS, write_part
 from dms_ray.generate.plan import GenerateConfig, generator_id, view_keys
@@ -287,8 +288,9 @@ class ViewWriter:
 
     def _extras(self, sample: StereoSample, generated: dict[str, np.ndarray]) -> None:
         if self.cfg.png_tree:
-            for n, img in generated.items():
-                atomic_write_bytes(self.output / "png" / n / f"{sample.sample_id}.png", encode_png(img))
+            for n, img in generated.items():  # named after the id, proven inside OUTPUT/png/
+                path = inside(self.output / "png" / n, id_relpath(sample.sample_id, ".png"))
+                atomic_write_bytes(path, encode_png(img))
         if sample.sample_id in self.picture_ids:
             self._pictures(sample, generated)
 
@@ -297,11 +299,11 @@ class ViewWriter:
 
         views = {"l": sample.left, "r": sample.right, **generated}
         positions = {"l": 0.0, "r": 1.0, **{n: self.specs[n].position for n in generated}}
-        safe = sample.sample_id.replace("/", "__")
+        safe = str(id_relpath(sample.sample_id)).replace("/", "__")
         folder = self.output / "pictures"
-        atomic_write_bytes(folder / f"{safe}_views.png",
+        atomic_write_bytes(inside(folder, f"{safe}_views.png"),
                            encode_png(pictures.view_sheet(views, positions=positions)))
         if sample.disp_left is not None and np.isfinite(sample.disp_left).any():
             sheet = pictures.warp_sheet({n: v for n, v in views.items() if n != "l"}, positions,
                                         sample.disp_left, sample.left)
-            atomic_write_bytes(folder / f"{safe}_warped.png", encode_png(sheet))
+            atomic_write_bytes(inside(folder, f"{safe}_warped.png"), encode_png(sheet))
