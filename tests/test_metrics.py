@@ -80,29 +80,31 @@ def test_depth_metrics_hand_values() -> None:
     # valid: (gt 2, pred 1) and (gt 4, pred 4); NaN, > max_depth and 0 GT are dropped
     gt = np.array([[2.0, 4.0, NAN, 100.0, 0.0]])
     pred = np.array([[1.0, 4.0, 3.0, 5.0, 5.0]])
-    m = depth_metrics(pred, gt)
+    m = depth_metrics(pred, gt, eigen_crop=False)  # a 1-row image: no Garg crop
     assert m["abs_rel"] == pytest.approx(0.25) and m["sq_rel"] == pytest.approx(0.25)
     assert m["rmse"] == pytest.approx(math.sqrt(0.5))
     assert m["rmse_log"] == pytest.approx(math.sqrt(math.log(2) ** 2 / 2))
     assert (m["delta1"], m["delta2"], m["delta3"]) == pytest.approx((0.5, 0.5, 0.5))
     assert m["n_images"] == 1
     # pred/gt ratio 1.5 passes delta2 (1.5625) but not delta1
-    m2 = depth_metrics(np.array([[3.0, 4.0]]), np.array([[2.0, 4.0]]))
+    m2 = depth_metrics(np.array([[3.0, 4.0]]), np.array([[2.0, 4.0]]), eigen_crop=False)
     assert (m2["delta1"], m2["delta2"]) == pytest.approx((0.5, 1.0))
 
 
 def test_depth_median_scaling_clipping_and_per_image_mean() -> None:
     gt = np.array([[2.0, 4.0]])
-    m = depth_metrics(np.array([[1.0, 2.0]]), gt, median_scaling=True)
+    m = depth_metrics(np.array([[1.0, 2.0]]), gt, eigen_crop=False, median_scaling=True)
     assert m["median_ratio"] == pytest.approx(2.0) and m["abs_rel"] == pytest.approx(0.0)
-    clipped = depth_metrics(np.array([[500.0, 4.0]]), np.array([[40.0, 4.0]]), max_depth=80.0)
+    clipped = depth_metrics(np.array([[500.0, 4.0]]), np.array([[40.0, 4.0]]), eigen_crop=False,
+                            max_depth=80.0)
     assert clipped["abs_rel"] == pytest.approx((40.0 / 40.0) / 2)  # 500 -> 80
     # per image then averaged (Monodepth2), not pooled over pixels
-    batch = depth_metrics(np.array([[[2.0, 2.0]], [[4.0, NAN]]]), np.array([[[2.0, 2.0]], [[2.0, NAN]]]))
+    batch = depth_metrics(np.array([[[2.0, 2.0]], [[4.0, NAN]]]), np.array([[[2.0, 2.0]], [[2.0, NAN]]]),
+                          eigen_crop=False)
     assert batch["abs_rel"] == pytest.approx(0.5) and batch["n_images"] == 2
-    assert math.isnan(depth_metrics(np.array([[1.0]]), np.array([[NAN]]))["rmse"])
+    assert math.isnan(depth_metrics(np.array([[1.0]]), np.array([[NAN]]), eigen_crop=False)["rmse"])
     with pytest.raises(MetricInputError, match="non-finite"):
-        depth_metrics(np.array([[NAN]]), np.array([[2.0]]))
+        depth_metrics(np.array([[NAN]]), np.array([[2.0]]), eigen_crop=False)
 
 
 def test_eigen_crop() -> None:
@@ -112,8 +114,8 @@ def test_eigen_crop() -> None:
     gt = np.full((375, 1242), 10.0)
     pred = gt.copy()
     pred[:153] = 20.0  # wrong only outside the crop
-    assert depth_metrics(pred, gt, eigen_crop=True)["abs_rel"] == pytest.approx(0.0)
-    assert depth_metrics(pred, gt)["abs_rel"] > 0.3
+    assert depth_metrics(pred, gt)["abs_rel"] == pytest.approx(0.0)  # the crop is the default
+    assert depth_metrics(pred, gt, eigen_crop=False)["abs_rel"] > 0.3
 
 
 def test_unavailable_region_is_none_with_zero_count() -> None:

@@ -37,7 +37,7 @@ def test_twice_the_ground_truth_known_answers():
     assert scaled["abs_rel"] == pytest.approx(0.0, abs=1e-12)
     assert scaled["median_ratio"] == pytest.approx(0.5) and scaled["delta1"] == 1.0
     # the prediction is clipped to 80 m before scoring: 1000 m against 40 m is AbsRel 1
-    assert depth_metrics(np.full((1, 4), 1000.0), np.full((1, 4), 40.0))["abs_rel"] == \
+    assert depth_metrics(np.full((1, 4), 1000.0), np.full((1, 4), 40.0), eigen_crop=False)["abs_rel"] == \
         pytest.approx(1.0)
 
 

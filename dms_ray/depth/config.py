@@ -109,23 +109,13 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class EvalConfig:
-    """pictures: validation frames drawn per evaluation.
+class DepthEvalOptions:
+    """How depth is scored (Monodepth2's ``evaluate_depth.py``): eigen_crop, the Garg crop of
+    the Eigen evaluation; min_depth / max_depth, valid ground truth and the clip of the
+    prediction (1e-3, 80 m); median_scaling, each prediction scaled by median(gt) /
+    median(pred) (off: a stereo-trained network predicts metric depth; Monodepth2 scales only
+    its monocular-trained models)."""
 
-    Depth (the monocular protocol, Table 7 of the DMS paper, as Monodepth2's
-    ``evaluate_depth.py``): frames with ``depth_gt`` (the ``kitti_eigen`` layout: Velodyne
-    ground truth) always get the depth metrics; ``depth`` also turns the disparity ground truth
-    of other frames into depth. Predicted depth = f·B / predicted disparity, with f·B the
-    frame's own ``focal_baseline`` (from its calibration), else ``focal_baseline`` here (px·m,
-    KITTI about 721 px x 0.54 m). eigen_crop: the Garg crop of Monodepth2's Eigen evaluation;
-    min_depth / max_depth: valid ground truth and the clip of the prediction (1e-3, 80 m);
-    median_scaling: scale each prediction by median(gt) / median(pred) (off: a stereo-trained
-    network predicts metric depth; Monodepth2 scales only its monocular-trained models).
-    """
-
-    pictures: int = 1
-    depth: bool = False
-    focal_baseline: float = 389.34
     eigen_crop: bool = True
     min_depth: float = 1e-3
     max_depth: float = 80.0
@@ -133,8 +123,28 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if not 0 < self.min_depth < self.max_depth:
-            raise ValueError(f"eval.min_depth / eval.max_depth: need 0 < min < max, got "
-                             f"{self.min_depth}, {self.max_depth}")
+            raise ValueError(f"depth metrics (eval.min_depth / eval.max_depth): need 0 < "
+                             f"min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+
+
+@dataclass(frozen=True)
+class EvalConfig(DepthEvalOptions):
+    """pictures: validation frames drawn per evaluation; the depth scoring options are
+    :class:`DepthEvalOptions` (its fields are this section's too: ``eval.eigen_crop``, …).
+
+    Depth (the monocular protocol, Table 7 of the DMS paper): frames with ``depth_gt`` (the
+    ``kitti_eigen`` layout: Velodyne ground truth) always get the depth metrics; ``depth`` also
+    turns the disparity ground truth of other frames into depth. Predicted depth = f·B /
+    predicted disparity, with f·B the frame's own ``focal_baseline`` (from its calibration),
+    else ``focal_baseline`` here (px·m, KITTI about 721 px x 0.54 m).
+    """
+
+    pictures: int = 1
+    depth: bool = False
+    focal_baseline: float = 389.34
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
         if not self.focal_baseline > 0:
             raise ValueError(f"eval.focal_baseline must be > 0, got {self.focal_baseline}")
 

@@ -12,7 +12,7 @@ import torch
 
 from dms_ray.data.shards import atomic_write_bytes
 from dms_ray.depth.batch import image_tensor
-from dms_ray.depth.config import DepthConfig
+from dms_ray.depth.config import DepthConfig, DepthEvalOptions
 from dms_ray.depth.data import Example
 from dms_ray.depth.eval_masks import example_masks, mask_source
 from dms_ray.depth.metrics import (
@@ -22,7 +22,6 @@ from dms_ray.depth.metrics import (
     unavailable_region,
 )
 from dms_ray.depth.mono_metrics import (
-    DepthEvalOptions,
     depth_from_disparity,
     image_depth_errors,
     mean_depth_errors,
@@ -67,7 +66,7 @@ def evaluate(model: torch.nn.Module, val_examples: Sequence[Example], max_disp: 
     Args:
         val_examples: decoded examples (``data.decode_example(with_gt=True)``); examples with
             neither ``disp_left`` nor ``depth_gt`` are skipped.
-        depth: ``focal_baseline`` (px·m) plus :class:`~dms_ray.depth.mono_metrics.
+        depth: ``focal_baseline`` (px·m) plus :class:`~dms_ray.depth.config.
             DepthEvalOptions` fields (``eigen_crop``, ``min_depth``, ``max_depth``,
             ``median_scaling``); ``None`` = Eigen defaults.
         depth_from_disp: score depth on disparity-GT frames too (default: ``depth`` given).

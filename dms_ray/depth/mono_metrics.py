@@ -10,31 +10,18 @@ computed per image and averaged over the images. NaN (or 0) ground truth is neve
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
+from dms_ray.depth.config import DepthEvalOptions
 from dms_ray.depth.metrics import ArrayLike, MetricInputError, _as_batch, _to_numpy
 
 # Garg crop as fractions of (H, H, W, W): rows top..bottom, columns left..right.
 EIGEN_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 DEPTH_KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
-
-
-@dataclass(frozen=True)
-class DepthEvalOptions:
-    """How depth is scored: the Garg crop, the valid range (and clip), median scaling."""
-
-    eigen_crop: bool = True
-    min_depth: float = 1e-3
-    max_depth: float = 80.0
-    median_scaling: bool = False
-
-    def __post_init__(self) -> None:
-        if not 0 < self.min_depth < self.max_depth:
-            raise MetricInputError(f"depth metrics: need 0 < min_depth < max_depth, got "
-                                   f"{self.min_depth}, {self.max_depth}")
 
 
 def eigen_crop_mask(height: int, width: int) -> np.ndarray:
@@ -61,10 +48,11 @@ def _errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
 
 
 def image_depth_errors(pred_depth: np.ndarray, gt_depth: np.ndarray,
-                       options: DepthEvalOptions = DepthEvalOptions(), where: str = "image"
+                       options: DepthEvalOptions | None = None, where: str = "image"
                        ) -> dict[str, float] | None:
     """The Table 7 errors of one image (``(H, W)`` metres, same shape), ``None`` when it has no
     valid ground truth pixel. With median scaling the ratio is returned as ``median_ratio``."""
+    options = options or DepthEvalOptions()
     p = np.asarray(pred_depth, np.float64)
     g = np.asarray(gt_depth, np.float64)
     if p.shape != g.shape or g.ndim != 2:
@@ -98,30 +86,26 @@ def mean_depth_errors(per_image: Sequence[dict[str, float] | None]) -> dict[str,
     return out
 
 
-def depth_metrics(
-    pred_depth: ArrayLike,
-    gt_depth: ArrayLike,
-    min_depth: float = 1e-3,
-    max_depth: float = 80.0,
-    eigen_crop: bool = False,
-    median_scaling: bool = False,
-) -> dict[str, float]:
+def depth_metrics(pred_depth: ArrayLike, gt_depth: ArrayLike,
+                  options: DepthEvalOptions | None = None, **fields: Any) -> dict[str, float]:
     """Table 7 metrics of ``(H, W)`` or ``(B, H, W)`` depth maps (metres, prediction resized to
     the ground truth first), per image then averaged (see the module docstring).
 
+    ``options`` (:class:`~dms_ray.depth.config.DepthEvalOptions`, default: the Eigen protocol
+    with the Garg crop), with any of its ``fields`` replaced (``eigen_crop=False``, …).
     Returns ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``delta1``–``delta3`` (fractions);
     ``n_images``; ``median_ratio`` (mean ratio) with ``median_scaling``. NaN metrics when no
     image has a valid pixel.
     """
+    options = dataclasses.replace(options or DepthEvalOptions(), **fields)
     where = "depth_metrics"
     p = _as_batch(_to_numpy(pred_depth, "pred_depth"), "pred_depth", where)
     g = _as_batch(_to_numpy(gt_depth, "gt_depth"), "gt_depth", where)
     if p.shape != g.shape:
         raise MetricInputError(f"{where}: pred {p.shape} and gt {g.shape} differ in shape")
-    options = DepthEvalOptions(eigen_crop, min_depth, max_depth, median_scaling)
     out = mean_depth_errors([image_depth_errors(p[i], g[i], options, f"{where}: image {i}")
                              for i in range(g.shape[0])])
-    if median_scaling and "median_ratio" not in out:
+    if options.median_scaling and "median_ratio" not in out:
         out["median_ratio"] = float("nan")
     return out
 
