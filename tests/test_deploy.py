@@ -30,6 +30,7 @@ def test_rayjob_entrypoint_parses_with_the_generate_job(monkeypatch):
     cfg = captured["cfg"]
     assert cfg.steps == 32 and cfg.views == ("ll", "rr", "c") and cfg.model.startswith("/mnt/data")
     assert cfg.tracking.tracking_uri.startswith("http://")
+    assert cfg.strict  # a failed sample fails the RayJob (exit 1), it is not SUCCEEDED
 
 
 def test_gpu_workers_request_gpus():

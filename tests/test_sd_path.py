@@ -196,3 +196,24 @@ def test_one_step_sample_is_the_decoded_x0_of_the_v_prediction(model):
         img = model.vae.decode(x0 / SD_SCALING).sample.clamp(-1, 1)[0]
     want = _uint8(img)
     assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
+
+
+def test_components_with_safetensors_never_read_a_pickled_bin(tmp_path):
+    """``use_safetensors=True`` wherever a component folder has ``.safetensors`` weights: a
+    ``.bin`` beside them that would run code when unpickled is never opened."""
+    from dms_ray.generator.model import load, safetensors_only
+    from dms_ray.generator.tiny import build_tiny
+
+    folder = tmp_path / "tiny"
+    build_tiny(seed=0, block_out_channels=(32, 32), text_dim=32, text_layers=1).save(folder)
+    assert safetensors_only(folder / "unet") == {"use_safetensors": True}
+    assert safetensors_only(tmp_path) == {}
+    marker = tmp_path / "pwned"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    torch.save({"x": Payload()}, folder / "unet" / "diffusion_pytorch_model.bin")
+    model = load(str(folder))
+    assert model.unet is not None and not marker.exists()

@@ -22,7 +22,7 @@ spec:
     --input /mnt/data/shards/kitti2015
     --output /mnt/data/views/kitti2015
     --model /mnt/data/models/dms-sd2-kitti
-    --views ll,rr,c --steps 32 --seed 0
+    --views ll,rr,c --steps 32 --seed 0 --strict
     --tracking-uri http://mlflow.dms.svc.cluster.local:5000
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 600

@@ -338,12 +338,18 @@ def _load_vae(path: Path) -> nn.Module:
     cfg = _read_json(path / "config.json")
     name = cfg.get("_class_name", "AutoencoderKL")
     if name == "PixelUnshuffleVAE":
-        return PixelUnshuffleVAE.from_pretrained(path)
+        return PixelUnshuffleVAE.from_pretrained(path, **safetensors_only(path))
     from diffusers import AutoencoderKL
 
     if name != "AutoencoderKL":
         raise ModelLoadError(f"{path}: unsupported VAE class {name!r}")
-    return AutoencoderKL.from_pretrained(path)
+    return AutoencoderKL.from_pretrained(path, **safetensors_only(path))
+
+
+def safetensors_only(folder: Path) -> dict[str, bool]:
+    """``use_safetensors=True`` for a component folder that holds ``.safetensors`` weights: a
+    pickled ``.bin`` beside them (which can run code when unpickled) is then never read."""
+    return {"use_safetensors": True} if any(Path(folder).glob("*.safetensors")) else {}
 
 
 def inspect_model_folder(folder: str | Path) -> tuple[dict[str, Any], dict[str, Path], int, int]:
@@ -399,10 +405,12 @@ def load_sd(
     info, paths, c, c_in = inspect_model_folder(folder)
     is_dms = bool(info)
     vae = _load_vae(paths["vae"])
-    unet = UNet2DConditionModel.from_pretrained(paths["unet"], torch_dtype=torch.float32)
+    unet = UNet2DConditionModel.from_pretrained(paths["unet"], torch_dtype=torch.float32,
+                                                **safetensors_only(paths["unet"]))
     if c_in == c:
         widen_conv_in(unet, widen_mode)
-    text_encoder = CLIPTextModel.from_pretrained(paths["text_encoder"])
+    text_encoder = CLIPTextModel.from_pretrained(paths["text_encoder"],
+                                                 **safetensors_only(paths["text_encoder"]))
     tokenizer = CLIPTokenizer.from_pretrained(str(paths["tokenizer"]))
     sched = _read_json(paths["scheduler"] / "scheduler_config.json")
     keep = {k: v for k, v in info.items() if k not in ("format", "version", "components",
