@@ -1,9 +1,21 @@
-"""In-memory encodings used by the shards: PNG bytes for images, raw float32 for disparity."""
+"""In-memory encodings used by the shards: PNG bytes for images, raw float32 for disparity.
+
+Every image is sized from its header before it is decoded (:func:`check_pixels`): a small file
+can claim 40000 x 40000 pixels, and decoding it would take gigabytes. The cap is
+:data:`MAX_PIXELS` (100 megapixels), or ``DMS_RAY_MAX_PIXELS`` in the environment of the process
+that decodes (a job's workers inherit the driver's).
+"""
 
 from __future__ import annotations
 
+import io
+import os
+
 import cv2
 import numpy as np
+
+MAX_PIXELS = 100_000_000
+MAX_PIXELS_ENV = "DMS_RAY_MAX_PIXELS"
 
 
 class DecodeError(ValueError):
@@ -22,11 +34,66 @@ def encode_png(image: np.ndarray, compression: int = 3) -> bytes:
     return buf.tobytes()
 
 
+def max_pixels() -> int:
+    """The pixel cap in force: ``DMS_RAY_MAX_PIXELS`` if set, else :data:`MAX_PIXELS`."""
+    raw = os.environ.get(MAX_PIXELS_ENV, "").strip()
+    if not raw:
+        return MAX_PIXELS
+    try:
+        value = int(float(raw))
+    except ValueError:
+        raise DecodeError(f"{MAX_PIXELS_ENV}={raw!r}: expected a number of pixels") from None
+    if value < 1:
+        raise DecodeError(f"{MAX_PIXELS_ENV}={raw!r}: must be >= 1")
+    return value
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from an image's header without decoding it: a PNG's IHDR directly,
+    other formats through Pillow (which reads only the header); None when the header is not
+    one it knows (OpenCV decides then). A header over Pillow's own bomb limit (~179 Mpx) is
+    a :class:`DecodeError` here already."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return int(im.size[0]), int(im.size[1])
+    except Image.DecompressionBombError as exc:
+        raise DecodeError(f"image header over the pixel cap: {exc}") from exc
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
+        return None
+
+
+def check_pixels(data: bytes, what: str) -> None:
+    """:class:`DecodeError` when the header claims more than :func:`max_pixels` pixels."""
+    try:
+        size = header_size(data)
+    except DecodeError as exc:
+        raise DecodeError(f"{what}: {exc}") from exc
+    cap = max_pixels()
+    if size is not None and size[0] * size[1] > cap:
+        raise DecodeError(f"{what}: the header claims {size[0]}x{size[1]} = {size[0] * size[1]:,} "
+                          f"pixels, over the cap of {cap:,} ({MAX_PIXELS_ENV}); not decoded")
+
+
+def imdecode(data: bytes, what: str) -> np.ndarray | None:
+    """``cv2.imdecode`` (as stored) after :func:`check_pixels`; an OpenCV error is a
+    :class:`DecodeError` naming ``what``."""
+    check_pixels(data, what)
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "cv2.error"
+        raise DecodeError(f"{what}: the decoder failed: {first}") from exc
+
+
 def decode_png(data: bytes, what: str = "image") -> np.ndarray:
     """PNG (or any OpenCV-readable) bytes -> uint8 ``(H, W, 3)`` RGB."""
     if not data:
         raise DecodeError(f"{what}: empty image bytes")
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    arr = imdecode(data, what)
     if arr is None:
         raise DecodeError(f"{what}: bytes are not a decodable image")
     return to_rgb8(arr, what)

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dms_ray.data.codec import DecodeError, encode_png, to_rgb8
+from dms_ray.data.codec import DecodeError, encode_png, imdecode, to_rgb8
 from dms_ray.data.shards import atomic_write_bytes
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -126,7 +126,10 @@ def _decode_unchanged(data: bytes, what: str) -> np.ndarray:
         check_png_structure(data, what)
     elif kind == "jpeg":
         check_jpeg_structure(data, what)
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        arr = imdecode(data, what)  # sized from the header first: the pixel cap
+    except DecodeError as exc:
+        raise FormatError(str(exc)) from exc
     if arr is None or arr.size == 0:
         raise FormatError(f"{what}: corrupt {kind.upper()} (the decoder rejected it)")
     return arr
