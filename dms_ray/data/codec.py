@@ -3,7 +3,8 @@
 Every image is sized from its header before it is decoded (:func:`check_pixels`): a small file
 can claim 40000 x 40000 pixels, and decoding it would take gigabytes. The cap is
 :data:`MAX_PIXELS` (100 megapixels), or ``DMS_RAY_MAX_PIXELS`` in the environment of the process
-that decodes (a job's workers inherit the driver's).
+that decodes (on a local cluster the workers inherit the driver's; on a remote one, set it in
+the job's runtime environment, e.g. ``ray job submit --runtime-env-json``).
 """
 
 from __future__ import annotations
