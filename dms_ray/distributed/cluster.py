@@ -121,15 +121,16 @@ def worker_resources(mode: str, workers: int, cpus_per_worker: float | Literal["
     def fits(c: float, n: int = workers) -> bool:
         return leaves_room_for_data(nodes, n, c, g, data_cpus + beside_cpus, packed_only=True)
 
-    top = 20 if cpus_per_worker == "auto" else max(20, int(float(cpus_per_worker) * 20 + 1e-9))
+    auto = cpus_per_worker == "auto"
+    top = 20 if auto else max(20, int(float(cpus_per_worker) * 20 + 1e-9))
 
     def most(n: int) -> float | None:  # the most CPUs (up to 1, or to the asked), in 0.05 steps
         return next((k / 20 for k in range(top, 0, -1) if fits(k / 20, n)), None)
 
-    auto = cpus_per_worker == "auto"
     c = most(workers) if auto else float(cpus_per_worker)
     if c is None or not fits(c):
-        hints = [] if auto or most(workers) is None else [f"cpus_per_worker={most(workers):g}"]
+        best = None if auto else most(workers)
+        hints = [f"cpus_per_worker={best:g}"] if best is not None else []
         fewer = next((k for k in range(workers - 1, 0, -1)
                       if (most(k) if auto else fits(float(cpus_per_worker), k))), None)
         hints += [f"{fewer} worker(s)"] if fewer else []
