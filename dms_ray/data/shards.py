@@ -257,6 +257,14 @@ class StereoSample:
         return int(self.left.shape[1])
 
 
+def view_row(sample_id: str, view: str, position: float, image_png: bytes, height: int, width: int,
+             generator: str, steps: int, scheduler: str, seed: int, params_key: str) -> dict[str, Any]:
+    """One row of a generated-view folder (``dms_ray.data.shards.VIEW_SCHEMA``)."""
+    return {"sample_id": sample_id, "view": view, "position": float(position), "image": image_png,
+            "height": int(height), "width": int(width), "generator": generator, "steps": int(steps),
+            "scheduler": scheduler, "seed": int(seed), "params_key": params_key}
+
+
 def encode_sample(sample: StereoSample) -> dict[str, Any]:
     """A shard row of ``sample``; its id must be usable (:func:`check_sample_id`: a
     :class:`~dms_ray.data.sample_ids.SampleIdError`, a ``ValueError``, otherwise)."""

@@ -25,8 +25,8 @@ from dms_ray.data.shards import (
     ShardWriter,
     part_files,
     read_table,
+    view_row,
 )
-from dms_ray.generate.rows import view_row
 from dms_ray.views import ViewSpec, get_view
 
 

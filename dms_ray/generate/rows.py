@@ -1,13 +1,12 @@
-"""Row builders shared by every job that writes or moves samples as Arrow rows.
+"""Rows of the generation job between its stages.
 
-- :func:`view_row`: one generated-view row (the generated-view **contract** of
-  ``docs/DESIGN.md``), used by the generation job, the reproduction and the oracle-view writer.
 - :func:`raw_row` / :func:`sample_from_raw`: a decoded stereo sample as raw uint8 bytes, the form
   in which the generation job moves samples between its decode tasks and its actors (decoding
   PNG once, in a CPU task, not on the GPU actor); :func:`error_row` stands for a sample that
   could not be decoded.
 
-Stereo shard rows are decoded by :func:`dms_ray.data.shards.decode_sample` (the one decoder).
+Stereo shard rows are decoded by :func:`dms_ray.data.shards.decode_sample` (the one decoder);
+a generated-view row is built by :func:`dms_ray.data.shards.view_row`.
 """
 
 from __future__ import annotations
@@ -25,14 +24,6 @@ RAW_SCHEMA = pa.schema([
     ("height", pa.int32()), ("width", pa.int32()), ("left", pa.binary()), ("right", pa.binary()),
     ("disp_left", pa.binary()),
 ])
-
-
-def view_row(sample_id: str, view: str, position: float, image_png: bytes, height: int, width: int,
-             generator: str, steps: int, scheduler: str, seed: int, params_key: str) -> dict[str, Any]:
-    """One row of a generated-view folder (``dms_ray.data.shards.VIEW_SCHEMA``)."""
-    return {"sample_id": sample_id, "view": view, "position": float(position), "image": image_png,
-            "height": int(height), "width": int(width), "generator": generator, "steps": int(steps),
-            "scheduler": scheduler, "seed": int(seed), "params_key": params_key}
 
 
 def raw_row(sample: StereoSample, views_todo: Sequence[str]) -> dict[str, Any]:

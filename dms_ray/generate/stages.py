@@ -35,10 +35,10 @@ import pyarrow.parquet as pq
 
 from dms_ray.data.codec import encode_png
 from dms_ray.data.sample_ids import id_relpath, inside
-from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample
+from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample, view_row
 from dms_ray.generate.outputs import TIMING_FIELDS, write_part
 from dms_ray.generate.plan import GenerateConfig, generator_id, view_keys
-from dms_ray.generate.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw, view_row
+from dms_ray.generate.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw
 
 SHARD_COLUMNS = ["sample_id", "left", "right", "height", "width", "disp_left"]
 

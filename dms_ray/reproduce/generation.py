@@ -50,9 +50,9 @@ def write_view_shards(folder: Path, generated: dict[str, dict[str, np.ndarray]],
                       cfg: ReproduceConfig) -> Path:
     """Generated views as view shards (the generated-view schema) that stage 2 reads like any other."""
     from dms_ray.data.codec import encode_png
+    from dms_ray.data.shards import view_row
     from dms_ray.generate.outputs import write_part
     from dms_ray.generate.plan import generator_id, params_key
-    from dms_ray.generate.rows import view_row
     from dms_ray.views import STANDARD
 
     gid = generator_id(cfg.model)
