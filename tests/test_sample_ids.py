@@ -103,3 +103,18 @@ def test_generation_contains_hostile_ids_and_records_a_nul_id(ray_cluster, tmp_p
     assert sorted(read_table(out / "views")["sample_id"].to_pylist()) == sorted(
         ["ok", "../../../escaped", "/abs/path/escaped"])
     assert json.loads((out / "summary.json").read_text())["failed"] == 1
+
+
+def test_a_repeated_id_is_an_error_row_naming_both_shards(tmp_path):
+    """Before: the last copy silently won and the summary counted a failure with no error row."""
+    from dms_ray.generate.inputs import list_shard_input
+
+    good = encode_sample(to_stereo_sample(render_scene(0, SceneConfig(height=16, width=24), 0), "a"))
+    for name, ids in (("part-0.parquet", ["a", "b"]), ("part-1.parquet", ["a", "c"])):
+        rows = [{k: {**good, "sample_id": sid}[k] for k in STEREO_SCHEMA.names} for sid in ids]
+        pq.write_table(pa.Table.from_pylist(rows, schema=STEREO_SCHEMA), tmp_path / name)
+    sources, ids, errors = list_shard_input(tmp_path)
+    assert ids == ["a", "b", "c"] and sources["a"].endswith("part-0.parquet")
+    assert len(errors) == 1 and errors[0]["sample_id"] == "a"
+    assert "part-0.parquet" in errors[0]["message"] and "part-1.parquet" in errors[0]["message"]
+    assert len(ids) + len(errors) == 4  # every row is an input, accounted for once

@@ -38,7 +38,8 @@ def detect_dataset(input_path: str) -> str:
 
 def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[str, str]]]:
     """Each sample's shard file (sample_id -> path), the sample ids in file order, and one error
-    row per unreadable file and per unusable id (``dms_ray.data.sample_ids``)."""
+    row per unreadable file, per unusable id (``dms_ray.data.sample_ids``) and per repeated
+    copy of an id (naming both files; the first copy is the one generated)."""
     sources: dict[str, str] = {}
     ids: list[str] = []
     errors: list[dict[str, str]] = []
@@ -55,6 +56,11 @@ def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[s
                 check_sample_id(sid, str(f))
             except SampleIdError as exc:  # an error row (escaped id), the rest go on
                 errors.append({"sample_id": ascii(sid), "stage": "read", "message": str(exc)})
+                continue
+            if sid in sources:  # the first copy is generated, each later one is an error row
+                errors.append({"sample_id": sid, "stage": "read", "message":
+                               f"duplicate sample_id {sid!r}: in {sources[sid]} and again in {f} "
+                               f"(this copy skipped)"})
                 continue
             ids.append(sid)
             sources[sid] = str(f)
