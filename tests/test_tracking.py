@@ -48,3 +48,26 @@ def test_default_uri_is_absolute_sqlite(tmp_path, monkeypatch):
     monkeypatch.setenv("DMS_RUNS_DIR", str(tmp_path / "r"))
     uri = tracking.default_tracking_uri()
     assert uri == f"sqlite:///{tmp_path / 'r' / 'mlflow.db'}" and uri.startswith("sqlite:////")
+
+
+def test_a_killed_training_driver_ends_the_run_its_checkpoint_recorded(tmp_path, mlflow_uri):
+    """``dms_ray.train.runs.end_killed_run`` (both training jobs' driver on SIGTERM)."""
+    import json
+
+    import mlflow
+
+    from dms_ray.tracking import TrackingConfig
+    from dms_ray.train.runs import end_killed_run
+
+    client = mlflow.MlflowClient(mlflow_uri)
+    run = client.create_run(client.create_experiment("killed"))  # RUNNING, as a SIGKILL leaves it
+    ckpt = tmp_path / "checkpoint_00000004"
+    ckpt.mkdir()
+    (ckpt / "meta.json").write_text(json.dumps({"global_step": 4, "mlflow_run_id": run.info.run_id}))
+    on, off = TrackingConfig(experiment="killed"), TrackingConfig(experiment="killed", enabled=False)
+    assert not end_killed_run(off, ckpt, "meta.json", mlflow_uri)
+    assert not end_killed_run(on, None, "meta.json", mlflow_uri)
+    assert client.get_run(run.info.run_id).info.status == "RUNNING"
+    assert end_killed_run(on, ckpt, "meta.json", mlflow_uri)
+    assert client.get_run(run.info.run_id).info.status == "KILLED"
+    assert not end_killed_run(on, ckpt, "meta.json", mlflow_uri)  # already ended

@@ -2,7 +2,7 @@
 ``meta.json`` (``global_step``, backbone, views, the MLflow run id, …), plain torch.
 
 The same folder is what Ray Train stores (``ray.train.Checkpoint.from_directory``) and what the
-in-process runner keeps under ``OUTPUT/checkpoints`` (:func:`local_checkpoints`). It is written
+in-process runner keeps under ``OUTPUT/checkpoints`` (:func:`local_store`). It is written
 in a staging folder inside the output first (:mod:`dms_ray.train.staging`; :func:`sweep_leftovers`
 removes what a killed run left). ``state.pt`` holds tensors and plain values only and is read
 with ``torch.load(weights_only=True)``: a file that would unpickle anything else is refused.
@@ -81,7 +81,7 @@ def sweep_leftovers(cfg: DepthConfig) -> list[Path]:
     return sweep_staging(*checkpoint_roots(cfg))
 
 
-def local_checkpoints(cfg: DepthConfig) -> LocalCheckpoints:
+def local_store(cfg: DepthConfig) -> LocalCheckpoints:
     """The in-process runner's store: ``OUTPUT/checkpoints/checkpoint_NNNNNNNN``, the last
     ``train.keep_last``."""
     return LocalCheckpoints(checkpoint_roots(cfg)[0], cfg.train.keep_last, META_FILE, checkpoint_step)
@@ -140,7 +140,7 @@ def init_from(model: torch.nn.Module, cfg: DepthConfig) -> dict[str, Any]:
 
 
 __all__ = [
-    "META_FILE", "STATE_FILE", "DepthInitError", "checkpoint_roots", "local_checkpoints",
+    "META_FILE", "STATE_FILE", "DepthInitError", "checkpoint_roots", "local_store",
     "checkpoint_step", "init_from", "init_source", "read_checkpoint", "sweep_leftovers",
     "write_checkpoint",
 ]

@@ -40,7 +40,7 @@ from dms_ray.depth.checkpoints import (
     checkpoint_roots,
     checkpoint_step,
     init_from,
-    local_checkpoints,
+    local_store,
     read_checkpoint,
     sweep_leftovers,
     write_checkpoint,
@@ -302,7 +302,7 @@ def train_depth_inprocess(cfg: DepthConfig, report: ReportFn | None = None) -> d
     with the committed checkpoint folder (or None), e.g. to forward to Ray Tune.
     """
     cfg, train, val = start_job(cfg, 1)
-    store = local_checkpoints(cfg)
+    store = local_store(cfg)
     resume = store.latest()
     start = checkpoint_step(resume) if resume is not None else 0
     device = torch.device("cuda" if torch.cuda.is_available() and cfg.scaling.use_gpu != "no"

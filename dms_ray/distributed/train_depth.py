@@ -17,7 +17,6 @@ every worker of a Ray Train v2 ``TorchTrainer``.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Iterator
 from pathlib import Path
@@ -119,10 +118,7 @@ def end_killed_run(cfg: DepthConfig) -> bool:
     MLflow run KILLED if it is still RUNNING. Its id is read from the newest Ray checkpoint; a
     run stopped before its first checkpoint is not known here (it stays RUNNING)."""
     latest = newest(checkpoint_folders(checkpoint_roots(cfg)[1], META_FILE), checkpoint_step)
-    if latest is None:
-        return False
-    run_id = json.loads((latest / META_FILE).read_text()).get("mlflow_run_id")
-    return runs.end_if_running(cfg.tracking, run_id, "KILLED", cfg.tracking.tracking_uri)
+    return runs.end_killed_run(cfg.tracking, latest, META_FILE, cfg.tracking.tracking_uri)
 
 
 def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[str, Any]:

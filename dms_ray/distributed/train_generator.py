@@ -29,7 +29,7 @@ from dms_ray.data.codec import decode_png
 from dms_ray.data.shards import StereoSample, decode_sample
 from dms_ray.distributed.cluster import ResourceError, worker_resources
 from dms_ray.generator.batches import fill_indices
-from dms_ray.generator.checkpoints import checkpoint_roots, latest_of, local_checkpoints
+from dms_ray.generator.checkpoints import checkpoint_roots, latest_of, local_store
 from dms_ray.generator.config import GeneratorJobConfig
 from dms_ray.generator.data import TrainDataError, shard_files
 from dms_ray.generator.loop import Pair, end_killed_run, prepare, run_local, train_loop
@@ -65,7 +65,7 @@ class RayContext:
 
         ckpt = ray.train.get_checkpoint()
         # a newer checkpoint of the same run written by the local backend (backends switched)
-        local = latest_of(local_checkpoints(self.cfg))
+        local = latest_of(local_store(self.cfg).all())
         if ckpt is None:
             return local
         # local storage: the checkpoint is a folder on this machine; otherwise download it

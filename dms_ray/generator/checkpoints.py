@@ -36,6 +36,7 @@ from dms_ray.train.checkpoints import (
     output_root,
     ray_root,
 )
+from dms_ray.train.context import LocalCheckpoints
 from dms_ray.train.init_from import InitFromError, json_step, load_into, newest_checkpoint, read_weights
 from dms_ray.train.staging import sweep_staging
 
@@ -92,9 +93,11 @@ def read_global_step(folder: str | Path) -> int:
     return int(json.loads((Path(folder) / TRAINER_STATE).read_text())["global_step"])
 
 
-def local_checkpoints(cfg: GeneratorJobConfig) -> list[Path]:
-    """Checkpoint folders the local backend wrote for this run, oldest first."""
-    return checkpoint_folders(checkpoint_roots(cfg)[0], TRAINER_STATE)
+def local_store(cfg: GeneratorJobConfig) -> LocalCheckpoints:
+    """The local backend's store: ``OUTPUT/local/NAME/checkpoint_NNNNNNNN``, the last
+    ``checkpoint.keep``."""
+    return LocalCheckpoints(checkpoint_roots(cfg)[0], cfg.checkpoint.keep, TRAINER_STATE,
+                            read_global_step)
 
 
 def checkpoint_roots(cfg: GeneratorJobConfig) -> tuple[Path, Path]:

@@ -16,7 +16,6 @@ Ray, and removed if that fails (:mod:`dms_ray.train.staging`).
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import shutil
 import time
@@ -36,11 +35,10 @@ from dms_ray.generator.batches import augment_batch, fill_indices
 from dms_ray.generator.build import build_model, check_init_from, check_model_source, step_settings
 from dms_ray.generator.checkpoints import (
     TRAINER_STATE,
-    checkpoint_roots,
     init_unet,
     latest_of,
+    local_store,
     ray_checkpoints,
-    read_global_step,
     restore_checkpoint,
     sweep_leftovers,
     write_checkpoint,
@@ -52,8 +50,8 @@ from dms_ray.generator.model import DMSModel
 from dms_ray.generator.sampler import DMSGenerator
 from dms_ray.generator.training import make_train_state, train_step
 from dms_ray.train import runs
-from dms_ray.train.context import LocalCheckpoints, TrainContext
 from dms_ray.train.context import LocalContext as BaseLocalContext
+from dms_ray.train.context import TrainContext
 from dms_ray.train.staging import is_staging, staging_folder
 
 log = logging.getLogger(__name__)
@@ -89,18 +87,12 @@ class LocalContext(BaseLocalContext):
 
     def __init__(self, cfg: GeneratorJobConfig) -> None:
         self.cfg = cfg
-        store = LocalCheckpoints(checkpoint_roots(cfg)[0], cfg.checkpoint.keep, TRAINER_STATE,
-                                 read_global_step)
-        super().__init__(store, torch.device("cuda" if torch.cuda.is_available()
-                                             and cfg.scaling.use_gpu != "no" else "cpu"))
-        self.root = store.root
-
-    def checkpoints(self) -> list[Path]:
-        return self.store.all()
+        super().__init__(local_store(cfg), torch.device("cuda" if torch.cuda.is_available()
+                                                        and cfg.scaling.use_gpu != "no" else "cpu"))
 
     def latest_checkpoint(self) -> Path | None:
         """The newest local checkpoint, or a newer one the Ray backend wrote for this run."""
-        return latest_of(self.checkpoints() + ray_checkpoints(self.cfg))
+        return latest_of(self.store.all() + ray_checkpoints(self.cfg))
 
     def train_pairs(self, rng: np.random.Generator) -> Iterator[list[Pair]]:
         files = shard_files(self.cfg.data.shards)
@@ -149,11 +141,8 @@ def end_killed_run(cfg: GeneratorJobConfig) -> bool:
     """After the driver was stopped (SIGTERM/SIGINT) while Ray workers trained: end the run's
     MLflow run KILLED if it is still RUNNING. Its id is read from the newest checkpoint; a run
     stopped before its first checkpoint is not known here (it stays RUNNING)."""
-    latest = LocalContext(cfg).latest_checkpoint()
-    if latest is None:
-        return False
-    run_id = json.loads((latest / TRAINER_STATE).read_text()).get("mlflow_run_id")
-    return runs.end_if_running(cfg.tracking, run_id, "KILLED", tracking_uri(cfg))
+    return runs.end_killed_run(cfg.tracking, LocalContext(cfg).latest_checkpoint(), TRAINER_STATE,
+                               tracking_uri(cfg))
 
 
 def validate(model: DMSModel, eval_unet: torch.nn.Module, samples: list[StereoSample],

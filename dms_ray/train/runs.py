@@ -2,13 +2,15 @@
 flattened config as params, nested under ``tracking.parent_run_id`` when a sweep asks) or, given
 the run id a checkpoint recorded, continues that run (params and parent are already set); other
 ranks, and ``tracking.enabled: false``, get a no-op. A driver that was stopped ends the run
-KILLED (:func:`end_if_running`); a SIGKILLed one leaves it RUNNING until the re-run continues it.
+KILLED (:func:`end_killed_run`); a SIGKILLed one leaves it RUNNING until the re-run continues it.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager, nullcontext
+from pathlib import Path
 from typing import Any
 
 from dms_ray import tracking
@@ -35,10 +37,13 @@ def metric_logger(run: Any) -> MetricLogger:
     return lambda metrics, step: tracking.log_metrics(metrics, step=step)
 
 
-def end_if_running(t: TrackingConfig, run_id: str | None, status: str, tracking_uri: str | None
-                   ) -> bool:
-    """End run ``run_id`` with ``status`` (``KILLED``) if it is still RUNNING; False when tracking
-    is off or the run is not known (stopped before its first checkpoint recorded it)."""
-    if not t.enabled or not run_id:
+def end_killed_run(t: TrackingConfig, checkpoint: Path | None, record: str,
+                   tracking_uri: str | None) -> bool:
+    """After the driver was stopped while workers trained: end KILLED the run whose id the
+    newest ``checkpoint`` recorded (its ``record`` JSON file, key ``mlflow_run_id``) if it is
+    still RUNNING. False when tracking is off or no checkpoint recorded a run (a run stopped
+    before its first checkpoint stays RUNNING)."""
+    if not t.enabled or checkpoint is None:
         return False
-    return tracking.end_run_if_running(run_id, status, tracking_uri)
+    run_id = json.loads((Path(checkpoint) / record).read_text()).get("mlflow_run_id")
+    return tracking.end_run_if_running(run_id, "KILLED", tracking_uri)
