@@ -94,6 +94,21 @@ def clamp_disp(disp_px: Tensor, max_disp_px: float) -> Tensor:
     return disp_px + (clamped - disp_px).detach()
 
 
+def clamp_output(out: dict, max_disp_px: float) -> dict:
+    """A copy of a contract dict with ``disp``, every ``disp_scales[i]`` (at ``max_disp_px``
+    scaled by ``w_i / W``) and every ``disp_iters[i]`` passed through :func:`clamp_disp`.
+
+    The networks return their published, unclamped output; this is the training-time option
+    (``loss.clamp_disp``) that keeps predictions inside ``[0, max_disp]`` for the warping loss.
+    """
+    width = out["disp"].shape[-1]
+    disp = clamp_disp(out["disp"], max_disp_px)
+    scales = [disp] + [clamp_disp(d, max_disp_px * d.shape[-1] / width)
+                       for d in out["disp_scales"][1:]]
+    iters = [clamp_disp(d, max_disp_px) for d in out["disp_iters"][:-1]] + [disp]
+    return {**out, "disp": disp, "disp_scales": scales, "disp_iters": iters}
+
+
 def disp_output(disp: Tensor, disp_scales: Sequence[Tensor] | None = None,
                 disp_iters: Sequence[Tensor] | None = None, **extra: Tensor) -> dict:
     """Build the output dictionary; ``disp_scales`` / ``disp_iters`` default to ``[disp]``."""
@@ -112,8 +127,10 @@ def validate_output(out: object, height: int, width: int, max_disp: float | None
 
     Shapes: ``disp`` ``[B, 1, H, W]``; every ``disp_scales[i]`` ``[B, 1, h_i, w_i]`` with
     ``disp_scales[0]`` at full resolution; every ``disp_iters[i]`` ``[B, 1, H, W]``.
-    With ``check_range`` (a device sync), values must be finite and in ``[0, max_disp]``
-    (scaled by ``w_i / W`` for the coarser scales).
+    With ``check_range`` (a device sync), values must be finite, and, where ``max_disp`` is
+    given (for outputs passed through :func:`clamp_output`), in ``[0, max_disp]`` (scaled by
+    ``w_i / W`` for the coarser scales). The networks' own outputs are unclamped, as
+    published: check them with ``max_disp=None``.
     """
     if not isinstance(out, dict):
         raise BackboneOutputError(f"{net}: output must be a dict, got {type(out).__name__}")
@@ -146,8 +163,10 @@ def validate_output(out: object, height: int, width: int, max_disp: float | None
         for what, d, scale in [("disp", disp, 1.0), *checks]:
             if not torch.isfinite(d).all():
                 raise BackboneOutputError(f"{net}: {what} has non-finite values")
+            if max_disp is None:
+                continue
             lo, hi = float(d.detach().min()), float(d.detach().max())
-            limit = math.inf if max_disp is None else max_disp * scale * (1 + 1e-5) + 1e-4
+            limit = max_disp * scale * (1 + 1e-5) + 1e-4
             if lo < 0 or hi > limit:
                 raise BackboneOutputError(
                     f"{net}: {what} spans [{lo:.3f}, {hi:.3f}] px, outside [0, {limit:.3f}]"

@@ -26,8 +26,9 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from dms_ray.depth.backbones import official
 from dms_ray.depth.backbones.common import BackboneError
-from dms_ray.torch_utils import load_weights_file
+from dms_ray.torch_utils import load_weights_file, unwrap
 
 
 class InitWeightsError(BackboneError):
@@ -98,31 +99,69 @@ def resnet_to_monodepth2(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
+def _fits(model: nn.Module, state: Mapping[str, Tensor]) -> bool:
+    """Whether ``state`` has exactly ``model``'s keys and shapes (dms-ray's own layout)."""
+    target = model.state_dict()
+    return set(state) == set(target) and all(
+        tuple(v.shape) == tuple(target[k].shape) for k, v in state.items())
+
+
+def _official(model: nn.Module, path: Path) -> tuple[dict[str, Tensor], list[str] | None]:
+    """The official checkpoint at ``path`` in dms-ray's keys, and the keys it must cover
+    (``None``: all; fewer for one file of a split format, e.g. Monodepth2's ``encoder.pth``)."""
+    fmt = official.format_of(model)
+    try:
+        raw = official.read_official(model, path)
+    except official.OfficialFormatError as err:
+        raise InitWeightsError(f"init_weights {str(path)!r}: {err}") from err
+    except Exception as err:  # any reader error becomes one clear message
+        raise InitWeightsError(f"init_weights {str(path)!r}: cannot read it "
+                               f"({type(err).__name__}: {err})") from err
+    state = official.from_official(model, raw)
+    read = {prefix for _, prefix in fmt.files if any(k.startswith(prefix) for k in raw)}
+    if not fmt.files or len(read) == len(fmt.files):
+        return state, None
+    expected = official.official_state(model)
+    part = {k: v for k, v in expected.items() if any(k.startswith(p) for p in read)}
+    return state, list(official.from_official(model, part))
+
+
 def load_init_weights(model: nn.Module, path: str | os.PathLike, strict: bool = True
                       ) -> nn.Module:
-    """Load the state dict at ``path`` into ``model`` (in place; returns it). See the module
-    docstring for the formats. Raises :class:`InitWeightsError` naming the file and the first
-    missing / unexpected / mis-shaped key."""
-    state = read_state_dict(path)
+    """Load the weights at ``path`` into ``model`` (in place; returns it): dms-ray's own state
+    dict, the network's official checkpoint as its repository saves it
+    (:mod:`.official`), or for Monodepth2 a torchvision ResNet. See the module docstring.
+    Raises :class:`InitWeightsError` naming the file and the first missing / unexpected /
+    mis-shaped key."""
+    path = Path(path)
+    has_official = isinstance(getattr(type(unwrap(model)), "official", None),
+                              official.OfficialFormat)
+    wanted: list[str] | None = None
+    label = repr  # how a key is named in an error: the official name where the file is official
+    if has_official and (path.is_dir() or not _fits(model, state := read_state_dict(path))):
+        state, wanted = _official(model, path)
+        label = official.naming(model)
+    else:
+        state = read_state_dict(path)
     target = model.state_dict()
-    partial = False
-    if type(model).__name__ == "Monodepth2" and is_torchvision_resnet(state) \
-            and not any(k.startswith("upconv") for k in state):
+    if wanted is None and type(unwrap(model)).__name__ == "Monodepth2" and \
+            is_torchvision_resnet(state) and not any(k.startswith("upconv") for k in state):
         state = resnet_to_monodepth2(state)
-        partial = True  # only the encoder
+        wanted = [k for k in target if k.startswith("encoder.")]  # only the encoder
     name = f"init_weights {str(path)!r}"
     for key, value in state.items():
         if key not in target:
-            raise InitWeightsError(f"{name}: key {key!r} is not in {type(model).__name__} "
-                                   f"(e.g. it has {next(iter(target))!r})")
+            raise InitWeightsError(f"{name}: key {label(key)} is not in "
+                                   f"{type(model).__name__} (e.g. it has "
+                                   f"{label(next(iter(target)))})")
         if tuple(value.shape) != tuple(target[key].shape):
-            raise InitWeightsError(f"{name}: key {key!r} has shape {tuple(value.shape)}, the "
-                                   f"model's is {tuple(target[key].shape)}")
-    wanted = [k for k in target if not partial or k.startswith("encoder.")]
-    missing = [k for k in wanted if k not in state]
+            raise InitWeightsError(f"{name}: key {label(key)} has shape "
+                                   f"{tuple(value.shape)}, the model's is "
+                                   f"{tuple(target[key].shape)}")
+    missing = [k for k in (target if wanted is None else wanted) if k not in state]
     if strict and missing:
         raise InitWeightsError(f"{name}: lacks {len(missing)} of the model's keys, first "
-                               f"{missing[0]!r}")
+                               f"{label(missing[0])}")
     with torch.no_grad():
         for key, value in state.items():
             target[key].copy_(value.to(target[key].dtype))
