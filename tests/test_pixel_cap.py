@@ -63,3 +63,42 @@ def test_make_shards_records_the_bomb_and_writes_the_rest(tmp_path):
     assert (report.num_listed, report.num_written, len(report.errors)) == (3, 2, 1)
     assert report.errors[0][0] == "generic/f1" and "40000x40000" in report.errors[0][1]
     assert "40000x40000" in (tmp_path / "shards" / "errors.csv").read_text()
+
+
+def test_disparity_readers_size_pfm_npy_and_png16_from_their_headers(tmp_path, monkeypatch):
+    from dms_ray.data.disparity_io import (
+        read_disparity,
+        write_disparity_kitti,
+        write_npy,
+        write_pfm,
+    )
+
+    disp = np.full((40, 50), 7.5, np.float32)
+    write_pfm(tmp_path / "d.pfm", disp)
+    write_npy(tmp_path / "d.npy", disp)
+    write_disparity_kitti(tmp_path / "d.png", disp)
+    for name in ("d.pfm", "d.npy", "d.png"):
+        assert read_disparity(tmp_path / name).shape == (40, 50)
+    # a PFM / .npy header claiming 40000 x 40000 with no data behind it: refused by its header
+    (tmp_path / "bomb.pfm").write_bytes(b"Pf\n40000 40000\n-1.0\n" + b"\0" * 64)
+    npy_header = b"{'descr': '<f4', 'fortran_order': False, 'shape': (40000, 40000), }"
+    npy_header += b" " * (63 - (10 + len(npy_header)) % 64) + b"\n"
+    (tmp_path / "bomb.npy").write_bytes(b"\x93NUMPY\x01\x00" + struct.pack("<H", len(npy_header))
+                                        + npy_header + b"\0" * 64)
+    for name in ("bomb.pfm", "bomb.npy"):
+        with pytest.raises(FormatError, match=rf"{name}: the header claims 40000x40000"):
+            read_disparity(tmp_path / name)
+    monkeypatch.setenv(MAX_PIXELS_ENV, "1000")  # 40 x 50 = 2000 pixels: every reader refuses
+    for name in ("d.pfm", "d.npy", "d.png"):
+        with pytest.raises(FormatError, match="over the cap of 1,000"):
+            read_disparity(tmp_path / name)
+
+
+def test_a_file_larger_than_the_cap_can_need_is_not_read(tmp_path, monkeypatch):
+    from dms_ray.data.disparity_io import read_disparity
+
+    monkeypatch.setenv(MAX_PIXELS_ENV, "10")  # at most 10 * 16 bytes + 1 MiB
+    big = tmp_path / "big.pfm"
+    big.write_bytes(b"Pf\n1 1\n-1.0\n" + b"\0" * ((1 << 20) + 200))
+    with pytest.raises(FormatError, match=r"big.pfm: 1,048,78\d bytes, over the 1,048,736"):
+        read_disparity(big)

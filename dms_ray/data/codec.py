@@ -73,10 +73,27 @@ def check_pixels(data: bytes, what: str) -> None:
         size = header_size(data)
     except DecodeError as exc:
         raise DecodeError(f"{what}: {exc}") from exc
+    if size is not None:
+        check_size(size[0], size[1], what)
+
+
+def check_size(width: int, height: int, what: str) -> None:
+    """:class:`DecodeError` when a ``width x height`` header (an image's, a PFM's, an
+    ``.npy``'s shape) is over :func:`max_pixels`."""
     cap = max_pixels()
-    if size is not None and size[0] * size[1] > cap:
-        raise DecodeError(f"{what}: the header claims {size[0]}x{size[1]} = {size[0] * size[1]:,} "
+    if width * height > cap:
+        raise DecodeError(f"{what}: the header claims {width}x{height} = {width * height:,} "
                           f"pixels, over the cap of {cap:,} ({MAX_PIXELS_ENV}); not decoded")
+
+
+#: An upper bound of the bytes per pixel of any file read (PFM RGB float32: 12), plus headers:
+#: a file larger than ``max_pixels() * BYTES_PER_PIXEL + 1 MiB`` is refused before it is read.
+BYTES_PER_PIXEL = 16
+
+
+def max_file_bytes() -> int:
+    """The largest input file read whole (see :data:`BYTES_PER_PIXEL`)."""
+    return max_pixels() * BYTES_PER_PIXEL + (1 << 20)
 
 
 def imdecode(data: bytes, what: str) -> np.ndarray | None:

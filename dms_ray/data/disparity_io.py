@@ -28,7 +28,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from dms_ray.data.codec import encode_png
+from dms_ray.data.codec import DecodeError, check_size, encode_png
 from dms_ray.data.formats import FormatError, _decode_unchanged, _read_bytes, sniff_format
 from dms_ray.data.shards import atomic_write_bytes
 
@@ -199,6 +199,10 @@ def _pfm_header(data: bytes, what: str) -> tuple[int, int, int, str, int]:
         raise FormatError(f"{what}: PFM size {width}x{height} is not positive")
     if scale == 0.0:
         raise FormatError(f"{what}: PFM scale is 0 (its sign gives the byte order)")
+    try:
+        check_size(width, height, what)
+    except DecodeError as exc:
+        raise FormatError(str(exc)) from exc
     channels = 3 if tokens[0] == b"PF" else 1
     return channels, width, height, ("<" if scale < 0 else ">"), pos
 
@@ -256,11 +260,26 @@ def write_pfm(path: str | Path, disp_px: np.ndarray, little_endian: bool = True)
 # --------------------------------------------------------------------------------------------
 
 
+def _check_npy_header(data: bytes, what: str) -> None:
+    """The pixel cap on an ``.npy``'s shape, read from its header before the array."""
+    stream = io.BytesIO(data)
+    version = np.lib.format.read_magic(stream)
+    read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+            else np.lib.format.read_array_header_2_0)
+    shape, _, _ = read(stream, max_header_size=1 << 16)  # the header only
+    if len(shape) >= 2:
+        try:
+            check_size(int(shape[1]), int(shape[0]), what)
+        except DecodeError as exc:
+            raise FormatError(str(exc)) from exc
+
+
 def read_npy(path: str | Path) -> np.ndarray:
     """``.npy`` disparity -> float32 (H, W); ``(H, W, 1)`` accepted; non-finite -> NaN."""
     what = str(path)
     data = _read_bytes(path)
     try:
+        _check_npy_header(data, what)
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise FormatError(f"{what}: not a readable .npy array: {exc}") from exc

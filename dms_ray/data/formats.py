@@ -20,7 +20,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from dms_ray.data.codec import DecodeError, encode_png, imdecode, to_rgb8
+from dms_ray.data.codec import (
+    MAX_PIXELS_ENV,
+    DecodeError,
+    encode_png,
+    imdecode,
+    max_file_bytes,
+    max_pixels,
+    to_rgb8,
+)
 from dms_ray.data.shards import atomic_write_bytes
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -42,7 +50,12 @@ def _read_bytes(path: str | Path) -> bytes:
         raise FormatError(f"{path}: no such file")
     if not path.is_file():
         raise FormatError(f"{path}: not a regular file")
+    limit = max_file_bytes()
     try:
+        size = path.stat().st_size
+        if size > limit:  # before reading: no image or disparity of capped size is this big
+            raise FormatError(f"{path}: {size:,} bytes, over the {limit:,} that "
+                              f"{max_pixels():,} pixels ({MAX_PIXELS_ENV}) can need; not read")
         data = path.read_bytes()
     except OSError as exc:
         raise FormatError(f"{path}: cannot be read: {exc}") from exc
