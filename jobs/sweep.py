@@ -4,18 +4,21 @@
     python jobs/sweep.py --config conf/sweep/kitti.yaml --tracking-uri http://mlflow:5000 --generate-missing
 
 Exit status: 0 every trial finished (or ASHA stopped it early), 1 a trial failed (each one is
-listed), 2 a setup error (config, views, resources) before any trial started.
+listed), 2 a setup error (config, views, resources) before any trial started. Re-running a
+sweep whose driver was killed resumes it (finished trials kept, the same parent MLflow run).
 """
 
 from __future__ import annotations
 
 import sys
 
-from dms_ray.cli import OUTPUT, TRACKING_URI, config_from_args, fail, job_parser
+from dms_ray.cli import OUTPUT, TRACKING_URI, Flag, config_from_args, fail, job_parser
 from dms_ray.data.views_io import MissingViewError
 from dms_ray.sweep import SweepConfig, SweepError, run_sweep
 
-FLAGS = (OUTPUT, TRACKING_URI)
+FLAGS = (OUTPUT, TRACKING_URI, Flag("resume", "start a new sweep even if the last run of this one "
+                                     "was killed (default: it resumes)", name="no-resume",
+                                     switch=True, value="false"))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,6 +22,7 @@ from dms_ray.depth.backbones import (
     PluginError,
     UnknownBackboneError,
     build_backbone,
+    clamp_output,
     disp_output,
     is_stereo,
     list_backbones,
@@ -219,8 +220,9 @@ def test_output_contract(name):
     max_disp = tiny_kwargs(name)["max_disp"]
     gen = torch.Generator().manual_seed(1)
     left, right, _ = shifted_pair(gen, batch=3)
-    out = run_backbone(net, left, right)  # training mode
-    validate_output(out, H, W, max_disp, name)
+    out = run_backbone(net, left, right)  # training mode: the published, unclamped output
+    validate_output(out, H, W, None, name)
+    validate_output(clamp_output(out, max_disp), H, W, max_disp, name)  # the training clamp
     assert out["disp"].dtype == torch.float32
     assert out["disp_scales"][0] is out["disp"] and out["disp_iters"][-1] is out["disp"]
     for d in out["disp_scales"]:  # each scale halves (or keeps) the resolution
@@ -234,7 +236,7 @@ def test_output_contract(name):
     calibrate_batch_norm(net, left, right)
     with torch.no_grad():
         full = run_backbone(net, left, right)
-        validate_output(full, H, W, max_disp, name)
+        validate_output(full, H, W, None, name)
         solo = run_backbone(net, left[1:2], right[1:2])
     assert float(full["disp"][1].std()) > 1e-3
     # PASMnet thresholds the attention mass (valid mask): rounding differences between batch
@@ -249,7 +251,7 @@ def test_smallest_input_and_extreme_max_disp(name):
     image = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(6))
     for max_disp in (8, 192):
         out = run_backbone(make_net(name, max_disp=max_disp), image, image.flip(3))
-        validate_output(out, 32, 32, max_disp, name)
+        validate_output(clamp_output(out, max_disp), 32, 32, max_disp, name)
 
 
 def test_architecture_options():
@@ -406,6 +408,19 @@ def test_convex_upsample_keeps_a_constant_field():
     torch.testing.assert_close(up[..., 4:8, 4:12], torch.full((1, 1, 4, 8), 6.0))
 
 
+def test_clamp_output_clamps_every_scale_straight_through():
+    d = torch.tensor([-2.0, 3.0, 12.0]).view(1, 1, 1, 3).expand(1, 1, 2, 3).clone()
+    d.requires_grad_(True)
+    coarse = d[..., :1, :1] * 1.0  # 1/3 of the width: its limit is max_disp / 3
+    out = clamp_output(disp_output(d, [d, coarse], [d * 2, d]), 9.0)
+    assert out["disp"][0, 0, 0].tolist() == [0.0, 3.0, 9.0]
+    assert out["disp_scales"][0] is out["disp"] and out["disp_iters"][-1] is out["disp"]
+    assert out["disp_iters"][0][0, 0, 0].tolist() == [0.0, 6.0, 9.0]
+    assert float(out["disp_scales"][1].max()) == 0.0  # -2 clamped into [0, 3]
+    out["disp"].sum().backward()  # straight through: clamped pixels keep their gradient
+    assert torch.all(d.grad == 1.0)
+
+
 def test_validate_output_rejects_broken_dicts():
     d = torch.full((1, 1, 32, 64), 4.0)
     validate_output(disp_output(d, [d, d[..., ::2, ::2] / 2]), 32, 64, max_disp=8)
@@ -414,7 +429,8 @@ def test_validate_output_rejects_broken_dicts():
     with pytest.raises(BackboneOutputError, match="outside"):
         validate_output(disp_output(d), 32, 64, max_disp=3)
     with pytest.raises(BackboneOutputError, match="outside"):
-        validate_output(disp_output(-d), 32, 64)
+        validate_output(disp_output(-d), 32, 64, max_disp=8)
+    validate_output(disp_output(-d), 32, 64)  # unclamped network outputs: only finite
     with pytest.raises(BackboneOutputError, match="disp_scales\\[1\\]"):  # coarse in px
         validate_output(disp_output(d, [d, d[..., ::2, ::2]]), 32, 64, max_disp=6)
     with pytest.raises(BackboneOutputError, match="disp must be"):

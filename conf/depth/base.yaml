@@ -35,6 +35,7 @@ loss:
   automask: false
   scales: 4
   sequence_gamma: 0.9
+  clamp_disp: true   # straight-through clamp of the outputs to [0, model.max_disp] before the loss (training only)
 augment:
   prob: 0.5
   brightness: 0.2

@@ -95,25 +95,25 @@ class DepthInitError(InitFromError, DepthDataError):
 RUN_PATTERNS = ("checkpoints/checkpoint_*", "ray/*/checkpoint_*")
 
 
-def init_source(path: str | Path) -> tuple[Path, dict[str, Any]]:
+def init_source(path: str | Path, setting: str = "train.init_from") -> tuple[Path, dict[str, Any]]:
     """Where ``train.init_from`` takes its weights: ``(file, meta)``.
 
     A checkpoint folder (``state.pt`` + ``meta.json``, as resume uses; a Ray Train one too), a
     run's output folder (its newest checkpoint) or a weights file (a ``state.pt``, or a plain
     state dict ``.pt`` / ``.pth`` / ``.safetensors``). ``meta``: the checkpoint's ``meta.json``
-    (empty for a bare file)."""
+    (empty for a bare file). ``setting`` names where the path came from in errors."""
     p = Path(path).expanduser().resolve()
     if p.is_file():
         meta_file = p.parent / META_FILE
         return p, (json.loads(meta_file.read_text()) if p.name == STATE_FILE
                    and meta_file.is_file() else {})
     if not p.is_dir():
-        raise DepthInitError(f"train.init_from {str(path)!r}: no such file or folder")
+        raise DepthInitError(f"{setting} {str(path)!r}: no such file or folder")
     folder = p if (p / STATE_FILE).is_file() else newest_checkpoint(
         p, RUN_PATTERNS, META_FILE, lambda c: json_step(c / META_FILE))
     if folder is None or not (folder / META_FILE).is_file():
         raise DepthInitError(
-            f"train.init_from {str(path)!r}: a folder with neither a checkpoint ({STATE_FILE} + "
+            f"{setting} {str(path)!r}: a folder with neither a checkpoint ({STATE_FILE} + "
             f"{META_FILE}) nor a run's checkpoints ({', '.join(RUN_PATTERNS)})")
     return folder / STATE_FILE, json.loads((folder / META_FILE).read_text())
 

@@ -167,6 +167,11 @@ class LossConfig:
         smoothness, PAM photometric / cycle / smoothness — plus, when the batch has further
         views, the DMS minimum over all of them); ``pasmnet`` needs the pasmnet backbone and
         ``r`` among the views.
+    clamp_disp: pass the network's outputs through a straight-through clamp to
+        ``[0, model.max_disp]`` (each scale at its own resolution) before the loss. The networks
+        return their published, unclamped output; the clamp is a training-time choice that
+        keeps the warping loss inside the image band (on by default, as dms-ray has always
+        trained). Evaluation and exported networks see the unclamped output.
     """
 
     alpha: float = 0.85
@@ -176,6 +181,7 @@ class LossConfig:
     sequence_gamma: float = 0.9
     scale_weighting: Literal["equal", "halving"] = "equal"
     kind: Literal["dms_min", "pasmnet"] = "dms_min"
+    clamp_disp: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.alpha <= 1.0:

@@ -208,7 +208,8 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
             rows = next(data_iter)
             examples = [random_crop(decode_example(r, cols), cfg.data.crop, rng) for r in rows]
             batch = move_batch(collate(examples, rng, cfg.augment), device)
-            out = train_step(net, batch, state, cfg.loss, amp_dtype, cfg.train.grad_clip)
+            out = train_step(net, batch, state, cfg.loss, amp_dtype, cfg.train.grad_clip,
+                             max_disp=cfg.model.max_disp)
             window.append(out)
             step = state.global_step
             final = step == max_steps

@@ -15,7 +15,13 @@ from typing import Any
 import torch
 
 from dms_ray.data.padding import pad_to_multiple
-from dms_ray.depth.backbones import SIZE_MULTIPLE, as_disp_dict, is_stereo, run_backbone
+from dms_ray.depth.backbones import (
+    SIZE_MULTIPLE,
+    as_disp_dict,
+    clamp_output,
+    is_stereo,
+    run_backbone,
+)
 from dms_ray.depth.batch import Batch
 from dms_ray.depth.config import LossConfig
 from dms_ray.depth.data import TrainingInputError
@@ -166,10 +172,13 @@ def make_scaler(amp_dtype: torch.dtype | None, device: torch.device) -> torch.am
 
 
 def train_step(model: torch.nn.Module, batch: Batch, state: StepState, loss_cfg: LossConfig,
-               amp_dtype: torch.dtype | None = None, grad_clip: float = 0.0) -> dict[str, float]:
+               amp_dtype: torch.dtype | None = None, grad_clip: float = 0.0,
+               max_disp: float | None = None) -> dict[str, float]:
     """One optimisation step on ``batch`` (already on the model's device).
 
-    Forward under autocast (``amp_dtype``; fp16 with ``state.scaler``), loss in float32,
+    Forward under autocast (``amp_dtype``; fp16 with ``state.scaler``), with
+    ``loss_cfg.clamp_disp`` and a ``max_disp`` (px) the outputs clamped to ``[0, max_disp]``
+    (straight-through, :func:`~dms_ray.depth.backbones.clamp_output`), loss in float32,
     backward, optional gradient clipping by global norm (after unscaling), optimizer and
     scheduler step, ``state.global_step += 1``.
 
@@ -183,6 +192,8 @@ def train_step(model: torch.nn.Module, batch: Batch, state: StepState, loss_cfg:
     with torch.autocast(device.type, dtype=amp_dtype or torch.float32,
                         enabled=amp_dtype is not None):
         out = predict(model, net_left, net_right)
+    if loss_cfg.clamp_disp and max_disp is not None:
+        out = clamp_output(out, max_disp)
     loss, logs = depth_loss(out, batch, loss_cfg)
     if not torch.isfinite(loss):
         raise FloatingPointError(f"step {state.global_step}: non-finite loss {float(loss)}")

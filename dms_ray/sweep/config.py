@@ -139,6 +139,9 @@ class SweepConfig:
     # experiment, tracking_uri, run_name (of the parent run; default: name), parent_run_id
     tracking: TrackingConfig = field(default_factory=lambda: TrackingConfig(experiment="dms-sweep"))
     compare: bool = True
+    # re-running the same sweep after its driver died continues it: finished trials are kept,
+    # unfinished ones resume from their checkpoints, the parent MLflow run goes on
+    resume: bool = True
 
     def __post_init__(self) -> None:
         if self.num_samples < 1 or self.max_failures < 0:

@@ -109,18 +109,70 @@ class SweepResult:
 
 
 class FailureLog(Callback):
-    """A Tune callback (``ray.tune.RunConfig(callbacks=...)``): retries and errors per trial."""
+    """A Tune callback (``ray.tune.RunConfig(callbacks=...)``): retries and errors per trial,
+    appended to ``path`` (JSON lines) as they happen, so a restored sweep (whose Tuner brings
+    back a pickled copy of this callback) still counts the retries of its first driver."""
 
-    def __init__(self) -> None:
-        self.retries: dict[str, int] = {}
-        self.errors: dict[str, str] = {}
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    def _events(self) -> list[dict[str, str]]:
+        if not self.path.is_file():
+            return []
+        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+
+    def _append(self, event: dict[str, str]) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(event) + "\n")
+
+    @property
+    def retries(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for e in self._events():
+            if e["event"] == "recover":
+                out[e["trial"]] = out.get(e["trial"], 0) + 1
+        return out
+
+    @property
+    def errors(self) -> dict[str, str]:
+        return {e["trial"]: e["error"] for e in self._events() if e["event"] == "error"}
 
     def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.retries[trial.trial_id] = self.retries.get(trial.trial_id, 0) + 1
-        log.warning("trial %s failed, retrying (%d)", trial.trial_id, self.retries[trial.trial_id])
+        self._append({"event": "recover", "trial": trial.trial_id})
+        log.warning("trial %s failed, retrying (%d)", trial.trial_id,
+                    self.retries[trial.trial_id])
 
     def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-        self.errors[trial.trial_id] = _short_error(trial.get_error())
+        self._append({"event": "error", "trial": trial.trial_id,
+                      "error": _short_error(trial.get_error())})
+
+
+#: Files of a sweep's run folder ``OUTPUT/NAME_STAMP``.
+SWEEP_FILE, PARENT_FILE, SUMMARY_FILE, FAILURES_FILE = (
+    "sweep.yaml", "parent_run_id", "summary.json", "failures.jsonl")
+
+
+def unfinished_sweep(root: Path, cfg: SweepConfig) -> Path | None:
+    """The run folder a killed driver of this same sweep left under ``root``: the newest
+    ``NAME_*`` folder, if it has no ``summary.json``, the same ``sweep.yaml``, its parent run
+    recorded and a restorable Tune experiment; else None (a new sweep starts)."""
+    from ray import tune
+
+    from dms_ray.config import dump_yaml
+
+    folders = sorted(p for p in root.glob(f"{cfg.name}_*") if (p / SWEEP_FILE).is_file())
+    if not cfg.resume or not folders:
+        return None
+    newest = folders[-1]
+    if (newest / SUMMARY_FILE).exists() or not (newest / PARENT_FILE).is_file():
+        return None
+    if (newest / SWEEP_FILE).read_text() != dump_yaml(cfg):
+        log.warning("sweep %s: %s was not finished but its sweep.yaml differs from this "
+                    "config; starting a new sweep", cfg.name, newest)
+        return None
+    if not tune.Tuner.can_restore(str(newest / "tune" / cfg.name)):
+        return None
+    return newest
 
 
 def _short_error(error: Any) -> str:
@@ -166,10 +218,15 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
     base, mode, request, concurrent = _trial_resources(cfg, base)
     scheduler = asha_scheduler(cfg.scheduler, base, len(train_ids)) if cfg.scheduler.asha else None
     space = param_space(cfg, rows, backbones)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir = root / f"{cfg.name}_{stamp}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    dump_yaml(cfg, run_dir / "sweep.yaml")
+    run_dir = unfinished_sweep(root, cfg)
+    resumed = (run_dir / PARENT_FILE).read_text().strip() if run_dir is not None else None
+    if run_dir is None:
+        run_dir = root / f"{cfg.name}_{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir.mkdir(parents=True, exist_ok=True)
+        dump_yaml(cfg, run_dir / SWEEP_FILE)
+    else:
+        log.info("sweep %s: resuming %s (its driver did not finish; parent run %s)",
+                 cfg.name, run_dir, resumed)
     log.info("sweep %s: %d backbone(s) x %d row(s), %s trials, %d at once (%s per trial)",
              cfg.name, len(backbones), len(rows), mode, concurrent, request)
 
@@ -181,9 +238,12 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
                      "generator": generator, "git_revision": git, "trial_mode": mode,
                      "max_concurrent": concurrent}
     with tracking.start_run(cfg.tracking.experiment, cfg.tracking.run_name or cfg.name,
-                            tracking_uri=uri, params=parent_params, tags={"sweep.role": "parent"},
-                            parent_run_id=cfg.tracking.parent_run_id) as parent:
+                            tracking_uri=uri, params=None if resumed else parent_params,
+                            tags={"sweep.role": "parent"}, run_id=resumed,
+                            parent_run_id=None if resumed else cfg.tracking.parent_run_id
+                            ) as parent:
         parent_id = parent.info.run_id
+        (run_dir / PARENT_FILE).write_text(parent_id)
         constants = {
             "depth": to_dict(base), "trials_root": str(run_dir / "trials"),
             "experiment": cfg.tracking.experiment, "tracking_uri": uri,
@@ -193,9 +253,9 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
             "name": cfg.name, "varying": varying_keys(cfg.space),
             "variants": {r.label: {"use": list(r.use), "order": r.order} for r in rows},
         }
-        failures = FailureLog()
+        failures = FailureLog(run_dir / FAILURES_FILE)
         grid = _tuner(cfg, constants, request, space, scheduler, concurrent, run_dir,
-                      failures).fit()
+                      failures, restore=resumed is not None).fit()
 
         # 5. close what a killed worker left open, list failures, compare
         result = _sweep_result(cfg, grid, failures, constants, run_dir, stereo, views,
@@ -255,12 +315,20 @@ def _trial_resources(cfg: SweepConfig, base: Any) -> tuple[Any, str, dict[str, f
 
 def _tuner(cfg: SweepConfig, constants: dict[str, Any], request: dict[str, float],
            space: dict[str, Any], scheduler: Any, concurrent: int, run_dir: Path,
-           failures: FailureLog) -> Any:
-    """The Tune ``Tuner`` of the sweep: :func:`sweep_trial` bound to ``constants``."""
+           failures: FailureLog, restore: bool = False) -> Any:
+    """The Tune ``Tuner`` of the sweep: :func:`sweep_trial` bound to ``constants``. With
+    ``restore``, the experiment a killed driver left in ``run_dir`` (``Tuner.restore``):
+    finished trials are kept as they are, unfinished and errored ones resume from their last
+    checkpoint (each trial's own folder also keeps its MLflow run and best checkpoint)."""
     from ray import tune
 
+    trainable = tune.with_resources(tune.with_parameters(sweep_trial, context=constants), request)
+    if restore:
+        return tune.Tuner.restore(str(run_dir / "tune" / cfg.name), trainable,
+                                  resume_unfinished=True, resume_errored=True,
+                                  param_space=space)
     return tune.Tuner(
-        tune.with_resources(tune.with_parameters(sweep_trial, context=constants), request),
+        trainable,
         param_space=space,
         tune_config=tune.TuneConfig(
             metric=cfg.scheduler.metric, mode=cfg.scheduler.mode,
@@ -296,9 +364,9 @@ def _sweep_result(cfg: SweepConfig, grid: Any, failures: FailureLog, constants: 
                          trials, 0.0)
     summary = {"parent_run_id": parent_id, "tracking_uri": uri, "data": str(stereo),
                "views": views, "trials": [dataclasses.asdict(t) for t in trials]}
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    tracking.log_artifact(run_dir / "summary.json")
-    tracking.log_artifact(run_dir / "sweep.yaml")
+    (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    tracking.log_artifact(run_dir / SUMMARY_FILE)
+    tracking.log_artifact(run_dir / SWEEP_FILE)
     if compare and result.finished:
         result.compare_markdown = compare_sweep(cfg.tracking.experiment, uri, parent_id,
                                                 run_dir / "compare")
