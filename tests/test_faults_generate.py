@@ -47,7 +47,18 @@ def assert_exactly_once(out: Path) -> dict:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["failed"] == 0 and summary["aborted"] == ""
     assert summary["written"] + summary["skipped"] == summary["inputs"] == N
+    assert summary["duplicates_removed"] == 0  # no unit was written twice
     return summary
+
+
+def kill_while_work_remains(out: Path, job, kill) -> int:
+    """Wait for the first part, check the job still has units to write, then ``kill()``;
+    the number of parts on disk at the kill (fewer than the job's units: work remained)."""
+    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
+    done = _parts(out)
+    assert job.poll() is None and done < N // 2, f"nothing left to kill: {done} parts"
+    kill()
+    return done
 
 
 @pytest.fixture(scope="module")
@@ -60,21 +71,23 @@ def one_node():
 def test_killed_actor_is_replaced_and_its_unit_written_once(one_node, shards, tmp_path):
     out = tmp_path / "out"
     job = one_node.run_job(_args(shards, out, "actors=1"))
-    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
-    assert one_node.kill("MapBatches(ViewWriter)") >= 1  # SIGKILL the generating actor
+    killed = []  # SIGKILL the generating actor while units remain
+    kill_while_work_remains(out, job, lambda: killed.append(one_node.kill("MapBatches(ViewWriter)")))
+    assert killed[0] >= 1
     log, _ = job.communicate(timeout=600)
     assert job.returncode == 0, log
     summary = assert_exactly_once(out)
     assert summary["views"] == N * len(VIEWS) and summary["written"] == N
+    assert len(summary["workers"]) >= 2, summary["workers"]  # a replacement actor wrote units
 
 
 def test_killed_driver_then_rerun_completes_without_duplicates(one_node, shards, tmp_path):
     out = tmp_path / "out"
     job = one_node.run_job(_args(shards, out, "actors=1"))
-    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
-    job.send_signal(signal.SIGKILL)
-    job.wait(timeout=60)
+    kill_while_work_remains(out, job, lambda: job.send_signal(signal.SIGKILL))
+    assert job.wait(timeout=60) == -signal.SIGKILL  # killed, not finished
     done_before = _parts(out)
+    assert not (out / "summary.json").exists()
     again = one_node.run_job(_args(shards, out, "actors=1"))
     log, _ = again.communicate(timeout=600)
     assert again.returncode == 0, log
@@ -110,8 +123,9 @@ def test_actors_that_leave_no_room_for_decoding_are_refused_not_hung(two_nodes, 
 def test_lost_node_costs_only_a_rerun_of_its_units(two_nodes, shards, tmp_path):
     out = tmp_path / "out"
     job = two_nodes.run_job(_args(shards, out, "actors=2", "cpus_per_actor=0.5"))
-    wait_for(lambda: _parts(out) >= 1, 300, "the first part", job)
-    assert two_nodes.kill_node(1) == 1  # the second node's raylet
+    killed = []  # the second node's raylet, while units remain
+    kill_while_work_remains(out, job, lambda: killed.append(two_nodes.kill_node(1)))
+    assert killed == [1]
     log, _ = job.communicate(timeout=600)
     assert job.returncode == 0, log
     summary = assert_exactly_once(out)

@@ -42,6 +42,8 @@ def _request(uri: str, path: str, body: dict | None = None, user: tuple[str, str
             return resp.status, json.loads(text) if text.strip().startswith("{") else {}
     except urllib.error.HTTPError as err:
         return err.code, {}
+    except (urllib.error.URLError, ConnectionError):  # not listening (yet)
+        return 0, {}
 
 
 @pytest.fixture(scope="module")
