@@ -9,7 +9,6 @@ import signal
 from pathlib import Path
 
 import pytest
-
 from local_cluster import LocalCluster, wait_for
 
 pytestmark = [pytest.mark.ray, pytest.mark.faults]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -65,21 +66,22 @@ def server(tmp_path_factory):
                              "--backend-store-uri", f"sqlite:///{tmp / 'mlflow.db'}",
                              "--artifacts-destination", str(tmp / "artifacts")],
                             env=env, cwd=tmp, stdout=open(tmp / "server.log", "w"),
-                            stderr=subprocess.STDOUT)
+                            stderr=subprocess.STDOUT, start_new_session=True)
     uri = f"http://127.0.0.1:{port}"
-    t0 = time.monotonic()
-    while _request(uri, "/health")[0] != 200:
-        if proc.poll() is not None or time.monotonic() - t0 > 120:
-            proc.kill()
-            raise AssertionError("mlflow server did not start:\n" + (tmp / "server.log").read_text())
-        time.sleep(0.5)
-    status, _ = _request(uri, "/api/2.0/mlflow/users/create",
-                         {"username": JOBS_USER, "password": JOBS_PASSWORD},
-                         user=("admin", ADMIN_PASSWORD))
-    assert status == 200, (tmp / "server.log").read_text()[-3000:]
-    yield uri
-    proc.terminate()
-    proc.wait(timeout=30)
+    try:
+        t0 = time.monotonic()
+        while _request(uri, "/health")[0] != 200:
+            if proc.poll() is not None or time.monotonic() - t0 > 120:
+                raise AssertionError("mlflow server did not start:\n" + (tmp / "server.log").read_text())
+            time.sleep(0.5)
+        status, _ = _request(uri, "/api/2.0/mlflow/users/create",
+                             {"username": JOBS_USER, "password": JOBS_PASSWORD},
+                             user=("admin", ADMIN_PASSWORD))
+        assert status == 200, (tmp / "server.log").read_text()[-3000:]
+        yield uri
+    finally:  # the server and the workers it started
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
 
 
 @pytest.fixture(scope="module")
