@@ -362,7 +362,7 @@ def test_parallax_attention_regression_and_valid_mask():
 def test_invalid_pixels_take_the_nearest_valid_value_of_their_row():
     disp = torch.tensor([[5.0, 1.0, 2.0, 3.0, 4.0, 6.0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
     valid = torch.tensor([[0.0, 1, 0, 0, 1, 0], [0.0, 0, 0, 0, 0, 0]])
-    out = fill_invalid(disp.view(1, 1, 2, 6), valid.view(1, 1, 2, 6))[0, 0]
+    out = fill_invalid(disp.view(1, 1, 2, 6), valid.view(1, 1, 2, 6), eps=0.0)[0, 0]
     assert out[0].tolist() == [1.0, 1.0, 1.0, 1.0, 4.0, 4.0]  # left neighbour, else right
     assert out[1].tolist() == [0.0] * 6  # no valid pixel in the row
 

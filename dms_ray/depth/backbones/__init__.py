@@ -18,7 +18,7 @@ torchvision ResNet-18 keys for Monodepth2's encoder). A config names a plug-in l
     net = build_backbone("my_pkg.nets:make_net", max_disp=192, width=32)  # make_net(**kwargs)
 
 Default builds (parameters): CFNet 22.4 M, GwcNet 6.9 M, IGEV-Stereo 12.6 M, Monodepth2 14.3 M,
-PASMnet 7.8 M, RAFT-Stereo 11.1 M, StereoNet 0.62 M.
+PASMnet 7.8 M, RAFT-Stereo 11.1 M, StereoNet 0.40 M.
 
 A plug-in's network may return this contract's dict or a bare ``[B, 1, H, W]`` disparity tensor
 (:func:`run_backbone` / :func:`as_disp_dict` complete it); it is taken as stereo unless its

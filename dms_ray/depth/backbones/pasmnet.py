@@ -5,7 +5,9 @@ Unsupervised Stereo Correspondence Learning", IEEE TPAMI 2020 (PASMnet; the DMS 
 ablation baseline); published code github.com/The-Learning-And-Vision-Atelier-LAVA/PAM. Own
 implementation of the published architecture (attention parts in
 :mod:`~dms_ray.depth.backbones.pasmnet_attention`, losses in
-:mod:`~dms_ray.depth.backbones.pasmnet_losses`); default build ~7.9 M parameters.
+:mod:`~dms_ray.depth.backbones.pasmnet_losses`); the default build computes the published
+forward pass (``PASMnet/models/PASMnet.py``, ``modules.py`` at commit c3a69d4) and has its
+7 818 432 parameters.
 
 1. Hourglass feature extractor (each view on its own, as published): stride-2 encoder blocks
    to 1/2 .. 1/32 (channels ``w, 2w, 3w, 4w, 5w`` = 32 .. 160), a 1/32 block and decoder blocks
@@ -13,22 +15,34 @@ implementation of the published architecture (attention parts in
 2. CAS-PAM: three stages (1/16, 1/8, 1/4) of ``pam_blocks`` = 4 parallax-attention blocks with
    widths 128 / 96 / 64; each stage's features (upsampled, fused with the next scale's by a 1x1
    conv) and costs (trilinearly upsampled) pass to the next stage.
-3. Output module at each scale: attention ``M_r2l`` / ``M_l2r`` = softmax of the costs over the
-   admissible ``0 <= x - x' < max_disp / s``; disparity ``x - sum_x' M_r2l(x, x') x'``; valid
-   mask = attention mass received > 0.1, cleaned by morphology; invalid pixels take the nearest
-   valid disparity of their row (partial-convolution fill).
+3. Output module at each scale: attention ``M_r2l`` / ``M_l2r`` = softmax of the costs over
+   ``x' <= x`` (the published default ``max_disp = 0``: no disparity band; with ``band`` also
+   ``x - x' < max_disp // s``), as the code computes it (masked costs set to 0, the row maximum
+   over all, sum + 1e-8); disparity ``x - sum_x' M_r2l(x, x') x'``; valid mask = attention mass
+   received > 0.1, cleaned by morphology; invalid pixels take the nearest valid disparity of
+   their row divided by ``1 + 1e-4`` per pixel of distance (the partial-convolution fill).
 4. Refinement (as published): an hourglass (1/4 .. 1/32 .. 1/4, then decoder blocks to 1/2 and
-   1) on the 1/4 left features and ``d_1/4 / 32`` predicts a residual ``r`` and a confidence
-   ``c`` at full resolution; ``d = 128 (up(d_1/4 / 32) (1 - c) + r c)``.
+   1) on the 1/4 left features and ``d_1/4 / 32`` predicts a residual ``r = max(., 0)`` (not
+   capped above) and a confidence ``c`` at full resolution; ``d = 128 (up(d_1/4 / 32) (1 - c) +
+   r c)``: ``>= 0``, no upper bound (the [0, max_disp] clamp is the training loop's
+   ``common.clamp_output``).
+
+Input: the [0, 1] images normalised with the ImageNet mean / std (the published data loaders'
+``transforms.Normalize``).
 
 Outputs: ``disp`` full resolution; ``disp_scales`` ``[d, d_1/4, d_1/8, d_1/16]`` (the output
 module's attention disparities, px of their own scale); ``valid_mask`` (the 1/4 left valid mask,
 nearest-upsampled). In training mode also ``"pam"``: ``{"att", "att_cycle", "valid"}`` lists
 (1/16, 1/8, 1/4) of pairs for :func:`~dms_ray.depth.backbones.pasmnet_losses.pasmnet_loss`.
 
-Differences from the published code: the attention band is ``max_disp`` (the published default
-0 means "no limit" beyond ``x' <= x``); the valid-mask morphology labels each image on its own
-(the code labels the batch as one 4-D array); the residual ``r >= 0`` and the output range use a
+Official checkpoint (``PASMnet.official``): ``{"epoch", "state_dict": <no prefix>, "loss",
+"EPE"}`` (``train.py``'s ``.pth.tar``) or a bare state dict; module names map by prefix pairs
+(``hourglass.E0`` = ``hourglass.enc.0``, ``cas_pam.stage1.pab1`` = ``cas_pam.stages.0.0``, ...).
+
+Difference from the published code: the valid-mask morphology labels each image on its own
+(the code labels the batch as one 4-D array, so its masks of a batch > 1 depend on the other
+images; identical for a batch of one).
+ use a
 straight-through clamp (``common.clamp_disp``) instead of ``torch.clamp`` so that clamped pixels
 keep a gradient.
 """
@@ -42,10 +56,9 @@ from torch import Tensor, nn
 from dms_ray.depth.backbones.common import (
     check_common_args,
     check_pair,
-    clamp_disp,
     disp_output,
-    num_candidates,
 )
+from dms_ray.depth.backbones.official import OfficialFormat
 from dms_ray.depth.backbones.pasmnet_attention import (
     SLOPE,
     CascadedPAM,
@@ -138,7 +151,7 @@ class Refinement(nn.Module):
         self.residual = nn.Sequential(conv_bn(ch[9], ch[9], 3),
                                       nn.Conv2d(ch[9], 1, 3, padding=1, bias=False))
 
-    def forward(self, feat: Tensor, disp4: Tensor, max_disp: float) -> Tensor:
+    def forward(self, feat: Tensor, disp4: Tensor) -> Tensor:
         """``feat`` 1/4 left features, ``disp4`` ``[B, 1, H/4, W/4]`` px at 1/4 -> full-res px."""
         d = disp4 / 2 ** 5
         x = torch.cat([d, feat], 1)
@@ -152,9 +165,40 @@ class Refinement(nn.Module):
         for block in self.up:
             x = block(_up2(x))
         conf = self.confidence(x)
-        res = clamp_disp(self.residual(x), max_disp / 2 ** 7)  # published: clamp(min=0)
+        res = torch.clamp(self.residual(x), min=0)  # published: no upper cap
         up = F.interpolate(d, scale_factor=4, mode="bilinear", align_corners=False)
         return (up * (1 - conf) + res * conf) * 2 ** 7
+
+
+def _official_renames(max_pam_blocks: int = 8) -> tuple[tuple[str, str], ...]:
+    """(official key prefix, dms-ray key prefix) pairs (PAM ``PASMnet/models``: ``EncoderB`` /
+    ``DecoderB`` ``.body`` = (conv + BN + leaky ReLU, ``ResB``), ``ResB.body`` and ``PAB.head``
+    flat ``Sequential`` s, stages ``stage1..3`` of ``pab1..4``, bottlenecks ``b2`` / ``b3``)."""
+    flat = (("0.", "0.0."), ("1.", "0.1."), ("3.", "1.0."), ("4.", "1.1."))  # conv, BN, -, conv, BN
+    blocks = {"hourglass": [("E0", "enc.0"), ("E1", "enc.1"), ("E2", "enc.2"), ("E3", "enc.3"),
+                            ("E4", "enc.4"), ("D0", "mid"), ("D1", "dec.0"), ("D2", "dec.1"),
+                            ("D3", "dec.2")],
+              "refine": [("E0", "enc.0"), ("E1", "enc.1"), ("E2", "enc.2"), ("E3", "enc.3"),
+                         ("D0", "mid"), ("D1", "dec.0"), ("D2", "dec.1"), ("D3", "dec.2"),
+                         ("D4", "up.0"), ("D5", "up.1")]}
+    pairs = []
+    for net, names in blocks.items():
+        for theirs, ours in names:
+            src, dst = f"{net}.{theirs}.body.", f"{net}.{ours}."
+            pairs.append((src + "0.", dst + "0."))
+            pairs += [(f"{src}1.body.{a}", f"{dst}1.body.{b}") for a, b in flat]
+    for stage in range(3):
+        for block in range(max_pam_blocks):
+            src = f"cas_pam.stage{stage + 1}.pab{block + 1}."
+            dst = f"cas_pam.stages.{stage}.{block}."
+            pairs += [(f"{src}head.{a}", f"{dst}head.{b}") for a, b in flat]
+            pairs.append((src, dst))  # query, key
+    pairs += [("cas_pam.b2.", "cas_pam.bottlenecks.0."), ("cas_pam.b3.", "cas_pam.bottlenecks.1.")]
+    for theirs, ours in (("confidence", "confidence"), ("disp", "residual")):
+        pairs += [(f"refine.{theirs}.0.", f"refine.{ours}.0.0."),
+                  (f"refine.{theirs}.1.", f"refine.{ours}.0.1."),
+                  (f"refine.{theirs}.3.", f"refine.{ours}.1.")]
+    return tuple(pairs)
 
 
 @register("pasmnet", tiny={"width": 8, "pam_blocks": 1, "max_disp": 32})
@@ -162,16 +206,22 @@ class PASMnet(nn.Module):
     """PASMnet (Wang et al. 2020); see the module docstring.
 
     Args:
-        max_disp: largest disparity, px at input resolution (the attention band).
+        max_disp: largest disparity, px at input resolution (the attention band with
+            ``band``; the training loop's clamp).
         width: base channels (paper: 32); hourglass ``(1..5) x width``, cascade ``4w, 3w, 2w``.
         pam_blocks: parallax-attention blocks per cascade stage (paper: 4).
         morphology: clean the valid masks with the published morphology (CPU round trip).
+        band: limit the attention to ``x - x' < max_disp // s`` at scale 1/s (the published
+            forward's ``max_disp > 0`` prior); off by default, as the published ``max_disp = 0``.
     """
 
     is_stereo = True
+    official = OfficialFormat("The-Learning-And-Vision-Atelier-LAVA/PAM", wrapper="state_dict",
+                              extras={"epoch": 0, "loss": [], "EPE": []},
+                              renames=_official_renames())
 
     def __init__(self, max_disp: float = 192, width: int = 32, pam_blocks: int = 4,
-                 morphology: bool = True) -> None:
+                 morphology: bool = True, band: bool = False) -> None:
         super().__init__()
         check_common_args("pasmnet", max_disp, width, min_width=2)
         if pam_blocks < 1:
@@ -179,6 +229,7 @@ class PASMnet(nn.Module):
         self.max_disp = float(max_disp)
         self.width = width
         self.morphology = morphology
+        self.band = band
         w = width
         self.hourglass = Hourglass((w, 2 * w, 3 * w, 4 * w, 5 * w))
         self.cas_pam = CascadedPAM((4 * w, 3 * w, 2 * w), pam_blocks)
@@ -194,11 +245,10 @@ class PASMnet(nn.Module):
         feats_left, guide = self.hourglass((left - self.mean) / self.std)
         feats_right, _ = self.hourglass((right - self.mean) / self.std)
         costs = self.cas_pam(feats_left, feats_right)  # 1/16, 1/8, 1/4
-        outs = [output_module(cost, num_candidates(self.max_disp, stride), self.training,
-                              self.morphology)
+        outs = [output_module(cost, int(self.max_disp) // stride if self.band else None,
+                              self.training, self.morphology)
                 for cost, stride in zip(costs, (16, 8, 4), strict=True)]
-        disp4 = outs[-1]["disp"]
-        disp = clamp_disp(self.refine(guide, disp4, self.max_disp), self.max_disp)
+        disp = self.refine(guide, outs[-1]["disp"])  # >= 0, unclamped above
         valid = F.interpolate(outs[-1]["valid_left"], size=(height, width), mode="nearest")
         extra: dict = {"valid_mask": valid}
         if self.training:

@@ -97,16 +97,24 @@ def upsample_cost(cost: Tensor, size: tuple[int, int, int]) -> Tensor:
                          align_corners=False).squeeze(1)
 
 
-def disparity_band_mask(width: int, num_disp: int, device: torch.device) -> Tensor:
-    """``[w, w']`` bool: ``True`` where ``0 <= x - x' < num_disp`` (left x, right x')."""
+def disparity_band_mask(width: int, num_disp: int | None, device: torch.device) -> Tensor:
+    """``[w, w']`` bool: ``True`` where ``0 <= x - x' < num_disp`` (left x, right x'); with
+    ``num_disp`` ``None`` or ``<= 0`` (the published ``max_disp = 0``) only ``x' <= x``."""
     x = torch.arange(width, device=device)
     offset = x[:, None] - x[None, :]  # [w, w'] = x - x'
+    if num_disp is None or num_disp <= 0:
+        return offset >= 0
     return (offset >= 0) & (offset < num_disp)
 
 
 def band_softmax(cost: Tensor, band: Tensor) -> Tensor:
-    """Softmax over the last axis restricted to ``band`` (zero elsewhere)."""
-    return torch.softmax(cost.masked_fill(~band, float("-inf")), dim=-1)
+    """Softmax over the last axis restricted to ``band`` (zero elsewhere), computed as the
+    published ``Output`` module does: costs outside the band are set to 0 (``torch.tril``), the
+    row maximum is taken over all of them, and the sum is offset by ``1e-8``."""
+    cost = torch.where(band, cost, cost.new_zeros(()))
+    weights = torch.exp(cost - cost.max(dim=-1, keepdim=True).values)
+    weights = torch.where(band, weights, weights.new_zeros(()))
+    return weights / (weights.sum(dim=-1, keepdim=True) + 1e-8)
 
 
 def attention_disparity(attention_r2l: Tensor) -> Tensor:
@@ -156,10 +164,15 @@ def attention_valid_mask(attention: Tensor, threshold: float = 0.1,
         return clean_valid_mask(valid) if morphology else valid.float()
 
 
-def fill_invalid(disp: Tensor, valid: Tensor) -> Tensor:
+#: The published partial-convolution fill divides by ``valid count + 1e-4`` at each step.
+FILL_EPS = 1e-4
+
+
+def fill_invalid(disp: Tensor, valid: Tensor, eps: float = FILL_EPS) -> Tensor:
     """Replace invalid pixels by the nearest valid value on the left in the row (else on the
-    right; 0 for a row without valid pixel): the result of the published partial-convolution
-    loops, vectorised. ``disp``, ``valid`` ``[B, 1, h, w]``."""
+    right; 0 for a row without valid pixel), divided by ``(1 + eps)`` per pixel of distance:
+    the result of the published partial-convolution loops (``regress_disp``: each step divides
+    by the valid count ``1`` plus ``1e-4``), vectorised. ``disp``, ``valid`` ``[B, 1, h, w]``."""
     width = disp.shape[-1]
     ok = valid > 0.5
     idx = torch.arange(width, device=disp.device).expand_as(disp)
@@ -167,18 +180,21 @@ def fill_invalid(disp: Tensor, valid: Tensor) -> Tensor:
     after = torch.where(ok, idx, width).flip(-1).cummin(dim=-1).values.flip(-1)
     from_left = disp.gather(-1, before.clamp(min=0))
     from_right = disp.gather(-1, after.clamp(max=width - 1))
-    fill = torch.where(before >= 0, from_left,
-                       torch.where(after < width, from_right, torch.zeros_like(disp)))
+    base = torch.tensor(1.0, dtype=disp.dtype, device=disp.device) + eps  # as the code rounds
+    fill = torch.where(before >= 0, from_left / base ** (idx - before).to(disp.dtype),
+                       torch.where(after < width, from_right / base ** (after - idx).to(disp.dtype),
+                                   torch.zeros_like(disp)))
     return torch.where(ok, disp, fill)
 
 
-def output_module(cost: tuple[Tensor, Tensor], num_disp: int, with_extras: bool,
+def output_module(cost: tuple[Tensor, Tensor], num_disp: int | None, with_extras: bool,
                   morphology: bool = True) -> dict:
     """PASMnet output module (section 3.3) at one scale.
 
     ``cost`` ``(r2l [B, h, w, w'], l2r [B, h, w', w])``; admissible disparities
-    ``0 <= x - x' < num_disp``. Returns ``disp`` ``[B, 1, h, w]`` (px of this scale; invalid
-    pixels filled from their neighbours), ``valid_left``; with ``with_extras`` also ``att``
+    ``0 <= x - x' < num_disp`` (``None`` / ``0``: every ``x' <= x``). Returns ``disp``
+    ``[B, 1, h, w]`` (px of this scale; invalid pixels filled from their neighbours),
+    ``valid_left``; with ``with_extras`` also ``att``
     ``(M_r2l, M_l2r)``, ``att_cycle`` ``(M_r2l M_l2r, M_l2r M_r2l)`` and ``valid``
     ``(valid_left, valid_right)`` for the attention losses.
     """

@@ -126,6 +126,13 @@ def _official(model: nn.Module, path: Path) -> tuple[dict[str, Tensor], list[str
     return state, list(official.from_official(model, part))
 
 
+def _torchvision_file(model: nn.Module, state: Mapping[str, Tensor], path: Path) -> bool:
+    """Whether ``path`` is a torchvision ResNet for Monodepth2's encoder under a name that is
+    not one of its official files (those go through :mod:`.official`)."""
+    return (type(unwrap(model)).__name__ == "Monodepth2" and is_torchvision_resnet(state)
+            and path.name not in dict(official.format_of(model).files))
+
+
 def load_init_weights(model: nn.Module, path: str | os.PathLike, strict: bool = True
                       ) -> nn.Module:
     """Load the weights at ``path`` into ``model`` (in place; returns it): dms-ray's own state
@@ -138,7 +145,8 @@ def load_init_weights(model: nn.Module, path: str | os.PathLike, strict: bool = 
                               official.OfficialFormat)
     wanted: list[str] | None = None
     label = repr  # how a key is named in an error: the official name where the file is official
-    if has_official and (path.is_dir() or not _fits(model, state := read_state_dict(path))):
+    if has_official and (path.is_dir() or not (_fits(model, state := read_state_dict(path))
+                                                or _torchvision_file(model, state, path))):
         state, wanted = _official(model, path)
         label = official.naming(model)
     else:
