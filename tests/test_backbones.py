@@ -474,7 +474,7 @@ def test_presets_tiny_and_realtime():
     assert rt.shared_backbone and rt.slow_fast and rt.n_gru_layers == 2 and rt.factor == 8
     assert rt.test_iters == 7 and not hasattr(rt, "fnet")
     left, right, _ = shifted_pair(torch.Generator().manual_seed(8), batch=1)
-    validate_output(rt(left, right, iters=2), H, W, 192, "raft_stereo")
+    validate_output(rt(left, right, iters=2), H, W, None, "raft_stereo")  # unclamped
     with pytest.raises(BackboneError, match="no preset 'fast'.*realtime"):
         build_backbone("raft_stereo", preset="fast")
     with pytest.raises(PluginError, match="presets exist only"):
@@ -518,7 +518,7 @@ def test_cfnet_sampled_volume_pairs_x_with_x_minus_d():
     samples = torch.tensor([0.0, 1.5, 3.0]).view(1, 3, 1, 1).expand(1, 3, 1, 8)
     warped = warp_samples(right, samples)[0, 0, :, 0]  # [N, w]: right(x - d), 0 outside
     assert warped[0].tolist() == list(range(8))
-    assert warped[1].tolist() == [0, 0, 0.5, 1.5, 2.5, 3.5, 4.5, 5.5]
+    assert warped[1].tolist() == [0, 0, 0, 1, 2, 3, 4, 5]  # published: integer column (x - d).long()
     assert warped[2].tolist() == [0, 0, 0, 0, 1, 2, 3, 4]
     s = disparity_samples(torch.full((1, 1, 1, 1), 2.0), torch.full((1, 1, 1, 1), 8.0), 2)
     assert s.flatten().tolist() == [2.0, 4.0, 6.0, 8.0]

@@ -55,7 +55,7 @@ def tiny(name: str, **overrides) -> nn.Module:
 # ---------------------------------------------------------------------------------------------
 
 #: (steps, Adam learning rate) per network. Measured EPE (px, visible pixels) of the tiny nets
-#: on this batch, start -> end: cfnet 11.15 -> 3.42, igev_stereo 9.06 -> 2.91,
+#: on this batch, start -> end: cfnet 4.84 -> 2.57, igev_stereo 9.06 -> 2.91,
 #: pasmnet 6.69 -> 3.40, raft_stereo 3.91 -> 2.35.
 LEARNING = {"pasmnet": (20, 1e-3), "raft_stereo": (20, 1e-3), "igev_stereo": (20, 2e-3),
             "cfnet": (20, 1e-3)}
