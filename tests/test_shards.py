@@ -109,3 +109,17 @@ def test_oracle_columns_check():
     views_io.check_oracle_columns(table, parse_views("r,ll,rr"))
     with pytest.raises(views_io.MissingViewError, match="view\\(s\\) p0.7500"):
         views_io.check_oracle_columns(table, parse_views("r,ll,0.75"))
+
+
+def test_the_temp_sweep_removes_only_dms_rays_own_temporary_files(tmp_path):
+    from dms_ray.data.shards import remove_stale_temp_files, temp_path
+
+    ours = temp_path(tmp_path / "views" / "part-1.parquet")
+    ours.parent.mkdir()
+    ours.write_bytes(b"half")
+    theirs = [tmp_path / ".upload.tmp", tmp_path / "views" / ".notes.md.swp.tmp",
+              tmp_path / ".x.0123abcg.tmp"]  # not 8 hex digits
+    for p in theirs:
+        p.write_bytes(b"another tool's")
+    assert remove_stale_temp_files(tmp_path) == [ours]
+    assert all(p.exists() for p in theirs) and not ours.exists()

@@ -18,6 +18,7 @@ overwrite (``overwrite=True`` clears the old parts first) or to append (new part
 from __future__ import annotations
 
 import os
+import re
 import uuid
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -119,13 +120,20 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
+#: The names :func:`temp_path` gives (``.NAME.<8 hex>.tmp``); other tools' temporary files
+#: (``.x.tmp``, ``.x.swp.tmp``, ...) never match.
+TEMP_NAME = re.compile(r"^\..+\.[0-9a-f]{8}" + re.escape(TMP_SUFFIX) + "$")
+
+
 def remove_stale_temp_files(folder: str | Path) -> list[Path]:
-    """Remove the temporary files (``.NAME.XXXXXXXX.tmp``) that killed writers left under
-    ``folder``; returns what was removed."""
+    """Remove the temporary files that killed dms-ray writers left under ``folder`` (only
+    names :func:`temp_path` makes: :data:`TEMP_NAME`); returns what was removed. Call it only
+    while holding the folder's lease (:mod:`dms_ray.generate.lease`): then no live job is
+    writing them."""
     root = Path(folder)
     if not root.is_dir():
         return []
-    stale = [p for p in root.rglob(f".*{TMP_SUFFIX}") if p.is_file()]
+    stale = [p for p in root.rglob(f".*{TMP_SUFFIX}") if p.is_file() and TEMP_NAME.match(p.name)]
     for p in stale:
         p.unlink(missing_ok=True)
     return stale
