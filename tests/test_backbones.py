@@ -390,11 +390,11 @@ def test_corr_pyramid_lookup_matches_direct_dot_products():
     for k, r in enumerate((-1, 0, 1)):  # level 0: right pixel x - 2 + r
         want = (fl[0, :, y, x] * fr[0, :, y, x - 2 + r]).sum() / 2.0
         torch.testing.assert_close(corr[0, k, y, x], want)
-    # level 1 (pairs averaged): x - d = 3 lies between the centres 2.5 of cell 1 (px 2, 3)
-    # and 4.5 of cell 2 (px 4, 5), a quarter of the way
+    # level 1 (pairs averaged) is read at (x - d) / 2 = 1.5, as the published code does:
+    # halfway between cell 1 (px 2, 3) and cell 2 (px 4, 5)
     full = torch.einsum("c,cv->v", fl[0, :, y, x], fr[0, :, y]) / 2.0
     cells = full.view(4, 2).mean(1)
-    torch.testing.assert_close(corr[0, 4, y, x], 0.75 * cells[1] + 0.25 * cells[2])
+    torch.testing.assert_close(corr[0, 4, y, x], 0.5 * cells[1] + 0.5 * cells[2])
     half = torch.full((1, 1, 2, 8), 2.5)  # level 0 at a half pixel: mean of neighbours
     want = (fl[0, :, y, x] * (fr[0, :, y, 2] + fr[0, :, y, 3]) / 2).sum() / 2.0
     torch.testing.assert_close(pyr.lookup(half)[0, 1, y, x], want)
@@ -460,7 +460,7 @@ def test_default_build_has_the_published_size_and_answers_at_64x128(name):
     image = torch.rand(1, 3, H, W, generator=torch.Generator().manual_seed(7))
     with torch.no_grad():
         out = run_backbone(net.eval(), image, torch.roll(image, -5, dims=3))
-    validate_output(out, H, W, 192, name)
+    validate_output(out, H, W, None, name)  # the published, unclamped output
 
 
 def test_presets_tiny_and_realtime():

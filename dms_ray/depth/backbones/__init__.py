@@ -13,12 +13,14 @@ about a second or less; further presets per network (``list_presets(name)``, e.g
 published size. Every built-in accepts ``max_disp`` (px at input resolution, default 192) and
 ``width`` (base channel count), plus its own options. ``init_weights=PATH`` loads a local state
 dict into any network (:func:`load_init_weights`; ``.pt`` / ``.pth`` / ``.safetensors``, and
-torchvision ResNet-18 keys for Monodepth2's encoder). A config names a plug-in like a built-in::
+torchvision ResNet-18 keys for Monodepth2's encoder), and every built-in's official checkpoint
+as its repository saves it (:mod:`.official`; ``export_official`` writes one back). A config
+names a plug-in like a built-in::
 
     net = build_backbone("my_pkg.nets:make_net", max_disp=192, width=32)  # make_net(**kwargs)
 
-Default builds (parameters): CFNet 22.4 M, GwcNet 6.9 M, IGEV-Stereo 12.6 M, Monodepth2 14.3 M,
-PASMnet 7.8 M, RAFT-Stereo 11.1 M, StereoNet 0.40 M.
+Default builds (parameters): CFNet 22.4 M, GwcNet 6.9 M (``preset="g"``: GwcNet-G, 6.5 M),
+IGEV-Stereo 12.6 M, Monodepth2 14.3 M, PASMnet 7.8 M, RAFT-Stereo 11.1 M, StereoNet 0.40 M.
 
 A plug-in's network may return this contract's dict or a bare ``[B, 1, H, W]`` disparity tensor
 (:func:`run_backbone` / :func:`as_disp_dict` complete it); it is taken as stereo unless its
@@ -37,8 +39,10 @@ Output dictionary (contract, Monodepth2-style)
 ``out = net(...)`` is a dict with
 
 * ``"disp"``: ``[B, 1, H, W]`` disparity of the left image in **pixels of the input
-  resolution**, ``0 <= disp <= max_disp``; left pixel ``(x, y)`` is seen by the right view at
-  ``(x - disp, y)``.
+  resolution**; left pixel ``(x, y)`` is seen by the right view at ``(x - disp, y)``. Every
+  built-in computes its published forward pass and returns its output unclamped (RAFT-Stereo's
+  and IGEV-Stereo's iterates can dip below 0, PASMnet's and StereoNet's exceed ``max_disp``);
+  :func:`clamp_output` (``loss.clamp_disp``, on in training) clamps to ``[0, max_disp]``.
 * ``"disp_scales"``: list, finest first, of ``[B, 1, h_i, w_i]`` disparities in **pixels of their
   own resolution** (so in ``[0, max_disp * w_i / W]``); ``disp_scales[0] is disp``. Multi-scale
   losses either compare at ``(h_i, w_i)`` or resize with :func:`upsample_disp`, which rescales
@@ -77,6 +81,7 @@ from dms_ray.depth.backbones.common import (
     upsample_disp,
     validate_output,
 )
+from dms_ray.depth.backbones.official import OfficialFormat, export_official, official_state
 from dms_ray.depth.backbones.registry import (
     BACKBONES,
     PRESETS,
@@ -104,16 +109,19 @@ __all__ = [
     "BackboneOutputError",
     "InitWeightsError",
     "InputSizeError",
+    "OfficialFormat",
     "PluginError",
     "UnknownBackboneError",
     "as_disp_dict",
     "build_backbone",
     "clamp_output",
     "disp_output",
+    "export_official",
     "is_stereo",
     "list_backbones",
     "list_presets",
     "load_init_weights",
+    "official_state",
     "preset_kwargs",
     "register",
     "resolve_plugin",

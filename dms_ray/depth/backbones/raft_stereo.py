@@ -2,33 +2,47 @@
 
 Reference: L. Lipson, Z. Teed, J. Deng, "RAFT-Stereo: Multilevel Recurrent Field Transforms for
 Stereo Matching", 3DV 2021 (after Teed & Deng, "RAFT", ECCV 2020); published code
-github.com/princeton-vl/RAFT-Stereo. Own implementation of the published architecture
-(pieces in :mod:`dms_ray.depth.backbones.recurrent`); the default build has ~11.1 M parameters
-like the paper's model.
+github.com/princeton-vl/RAFT-Stereo (followed at commit 6068c1a). Own implementation of the
+published forward pass (pieces in :mod:`dms_ray.depth.backbones.recurrent`).
 
-1. Feature encoder (instance norm, both views in one batch) to ``1 / 2^n_downsample`` (1/4),
-   ``4 width`` = 256 channels. Context encoder (batch norm, left view only) giving a hidden state
-   (``tanh``) and a context (``ReLU``) per GRU level at 1/4, 1/8, 1/16; the context is turned once
-   into the three gate biases of each level's ConvGRU. ``shared_backbone`` (the real-time model):
-   one trunk for both, matching features from a residual block + 3x3 conv on it.
+Published forward pass (the default build computes it):
+
+0. Input ``[0, 255]`` mapped to ``[-1, 1]`` by ``2 (x / 255) - 1`` (here the ``[0, 1]`` input
+   is scaled to ``[0, 255]`` first: :func:`to_signed`).
+1. Feature encoder ``fnet`` (instance norm, both views in one batch) to ``1 / 2^n_downsample``
+   (1/4), ``4 width`` = 256 channels. Context encoder ``cnet`` (batch norm, left view only)
+   giving a hidden state (``tanh``) and a context (``ReLU``) per GRU level at 1/4, 1/8, 1/16;
+   ``context_zqr_convs`` turn the context once into the three gate biases of each level's
+   ConvGRU. ``shared_backbone`` (the real-time model): one trunk for both, matching features
+   from a residual block + 3x3 conv (``conv2``) on it.
 2. All-pairs correlation along each row, ``<f_l(x), f_r(x')> / sqrt(C)``, average-pooled along
-   ``x'`` into ``corr_levels`` (4) levels, looked up with radius ``corr_radius`` (4) around
-   ``x - d``.
-3. From ``d = 0``, ``iters`` updates (22 in training, ``test_iters`` = 32 in eval mode): motion
-   features from the lookup and ``d``; the multilevel GRUs (``n_gru_layers`` = 3: 1/16 and 1/8
-   GRUs see the pooled finer and the upsampled coarser hidden states); ``d += delta d`` from the
-   1/4 state. ``slow_fast``: the coarser GRUs run one (1/8) and two (1/16) extra times per
-   iteration. ``d`` is detached between iterations (as in RAFT).
-4. Every iterate is upsampled by RAFT's convex combination of its 3x3 neighbourhood (masks from
-   the finest hidden state, scaled by 0.25) and clamped to ``[0, max_disp]`` (straight-through
-   gradient). Eval mode upsamples only the last iterate.
+   ``x'`` into ``corr_levels`` (4) levels; level ``l`` is looked up at ``x' / 2^l + k``,
+   ``|k| <= corr_radius`` (4), around the current match ``x' = x + flow``.
+3. The flow is carried as 2 channels ``(-d, 0)`` (``coords1 - coords0``; the vertical channel
+   stays 0): from ``flow = 0``, ``iters`` updates (22 in training, ``test_iters`` = 32 in eval
+   mode): motion features from the lookup and the 2-channel flow (``convf1`` sees both
+   channels, the motion conv gives 126 channels + the flow); the multilevel GRUs
+   (``n_gru_layers`` = 3: 1/16 and 1/8 GRUs see the pooled finer and the upsampled coarser
+   hidden states); ``flow += delta`` from the 2-channel ``flow_head`` with its vertical channel
+   set to 0. ``slow_fast``: the coarser GRUs run one (1/8) and two (1/16) extra times per
+   iteration. The flow is detached between iterations.
+4. Every iterate is upsampled by RAFT's convex combination of its 3x3 neighbourhood (masks
+   ``update_block.mask`` from the finest hidden state, scaled by 0.25); eval mode upsamples only
+   the last iterate. The published test-time output is ``(flow at 1/4, flow_up)``: here
+   ``disp = -flow_up`` (horizontal channel), not clamped (``common.clamp_output`` is the
+   training-time clamp).
 
-Differences from the published code, all small: the disparity is carried as a positive
-``d`` (the code carries the flow ``-d`` plus an always-zero vertical channel: the motion encoder
-and the head here have 1 channel where the code has 2); correlation pyramid levels are sampled at
-the exact centres of their pooled cells, ``(x - (2^l - 1) / 2) / 2^l`` (the code uses
-``x / 2^l``, a quarter-cell shift); context heads of GRU levels that are not used are not built;
-outputs are clamped to ``max_disp``.
+Official checkpoint (``RAFTStereo.official``): the released ``raftstereo-*.pth`` files are the
+``state_dict`` of an ``nn.DataParallel``: a bare dict, every key prefixed ``module.``; the
+module names here are the official ones, so keys map one to one (RAFT's residual blocks list
+their projection norm twice, as ``norm3`` and ``downsample.1``). Parameters of the default
+build: 11 116 176, as the official model. GRU levels that ``n_gru_layers < 3`` does not use are
+not built (the official code builds them anyway: they are ``official.unused``, zeros on export),
+so the released real-time checkpoint loads into ``preset="realtime"`` too.
+
+Checked side by side with the official code (commit 6068c1a, run outside the project, random
+official weights, 64x128): identical outputs (max abs difference 0.0) for the default build in
+eval mode (32 iterations) and training mode, and for the real-time preset.
 """
 
 from __future__ import annotations
@@ -40,20 +54,23 @@ from dms_ray.depth.backbones.common import (
     BackboneError,
     check_common_args,
     check_pair,
-    clamp_disp,
     disp_output,
 )
+from dms_ray.depth.backbones.official import OfficialFormat
 from dms_ray.depth.backbones.recurrent import (
+    RAFT_LEVELS,
     ContextEncoder,
+    ConvGRU,
     CorrPyramid1D,
     FeatureEncoder,
     MultiLevelUpdate,
     ResidualBlock,
     convex_upsample,
+    to_signed,
 )
 from dms_ray.depth.backbones.registry import register
 
-__all__ = ["RAFTStereo", "CorrPyramid1D", "convex_upsample"]
+__all__ = ["RAFTStereo", "CorrPyramid1D", "convex_upsample", "to_signed"]
 
 REALTIME = {"shared_backbone": True, "n_downsample": 3, "n_gru_layers": 2, "slow_fast": True,
             "test_iters": 7}
@@ -67,7 +84,8 @@ class RAFTStereo(nn.Module):
     """RAFT-Stereo (Lipson et al. 2021); see the module docstring.
 
     Args:
-        max_disp: outputs are clamped to ``[0, max_disp]`` px at input resolution.
+        max_disp: kept for the common interface (RAFT-Stereo has no disparity range; the
+            training-time clamp uses it).
         width: encoder base channels (paper: 64); stages ``w, 1.5 w, 2 w``, matching features
             ``4 w``, hidden state and context ``2 w`` per level, motion features ``2 w``.
         iters: GRU iterations in training mode (paper: 22); ``test_iters`` in eval mode (32).
@@ -84,6 +102,8 @@ class RAFTStereo(nn.Module):
     """
 
     is_stereo = True
+    official = OfficialFormat("princeton-vl/RAFT-Stereo", prefix="module.",
+                              unused=lambda net: net.unused_official())
 
     def __init__(self, max_disp: float = 192, width: int = 64, iters: int = 22,
                  test_iters: int = 32, n_gru_layers: int = 3, n_downsample: int = 2,
@@ -103,21 +123,43 @@ class RAFTStereo(nn.Module):
         self.n_gru_layers, self.factor = n_gru_layers, 2 ** n_downsample
         self.corr_levels, self.corr_radius = corr_levels, corr_radius
         self.slow_fast, self.shared_backbone = slow_fast, shared_backbone
+        self.context_norm, self.n_downsample = context_norm, n_downsample
         hidden = self.hidden = 2 * width
         self.cnet = ContextEncoder(width, [hidden, hidden], context_norm, n_downsample,
-                                   n_gru_layers)
+                                   n_gru_layers, RAFT_LEVELS)
+        corr_ch = corr_levels * (2 * corr_radius + 1)
+        mask = nn.Sequential(nn.Conv2d(hidden, 4 * width, 3, padding=1), nn.ReLU(inplace=True),
+                             nn.Conv2d(4 * width, 9 * self.factor ** 2, 1))
+        self.update_block = MultiLevelUpdate(hidden, corr_ch, width, n_gru_layers, 4 * width,
+                                             flow_ch=2, names=RAFT_LEVELS,
+                                             head_name="flow_head", tag="f", mask=mask,
+                                             mask_name="mask")
+        self.context_zqr_convs = nn.ModuleList([nn.Conv2d(hidden, 3 * hidden, 3, padding=1)
+                                                for _ in range(n_gru_layers)])
         if shared_backbone:
-            self.fnet_head = nn.Sequential(ResidualBlock(2 * width, 2 * width, "instance"),
-                                           nn.Conv2d(2 * width, 4 * width, 3, padding=1))
+            self.conv2 = nn.Sequential(ResidualBlock(2 * width, 2 * width, "instance"),
+                                       nn.Conv2d(2 * width, 4 * width, 3, padding=1))
         else:
             self.fnet = FeatureEncoder(width, 4 * width, "instance", n_downsample)
-        self.context_zqr = nn.ModuleList([nn.Conv2d(hidden, 3 * hidden, 3, padding=1)
-                                          for _ in range(n_gru_layers)])
-        corr_ch = corr_levels * (2 * corr_radius + 1)
-        self.update = MultiLevelUpdate(hidden, corr_ch, width, n_gru_layers, 4 * width)
-        self.mask_head = nn.Sequential(nn.Conv2d(hidden, 4 * width, 3, padding=1),
-                                       nn.ReLU(inplace=True),
-                                       nn.Conv2d(4 * width, 9 * self.factor ** 2, 1))
+
+    def unused_official(self) -> dict[str, Tensor]:
+        """The parameters the official code builds for GRU levels that ``n_gru_layers < 3``
+        does not use (``cnet.layer5``, ``cnet.outputs32``, ``update_block.gru32`` ... of the
+        real-time model), as zeros: dropped on load, written on export."""
+        if self.n_gru_layers == 3:
+            return {}
+        hidden, n = self.hidden, self.n_gru_layers
+        with torch.device("meta"):
+            full = {"cnet": ContextEncoder(self.width, [hidden, hidden], self.context_norm,
+                                           self.n_downsample, 3, RAFT_LEVELS),
+                    "update_block.gru16": ConvGRU(hidden, hidden),
+                    "update_block.gru32": ConvGRU(hidden, hidden)}
+        if n == 2:
+            del full["update_block.gru16"]
+        ours = self.state_dict()
+        return {f"{prefix}.{k}": torch.zeros(v.shape, dtype=v.dtype)
+                for prefix, module in full.items() for k, v in module.state_dict().items()
+                if f"{prefix}.{k}" not in ours}
 
     def encode(self, left: Tensor, right: Tensor
                ) -> tuple[Tensor, Tensor, list[Tensor], list[list[Tensor]]]:
@@ -126,13 +168,13 @@ class RAFTStereo(nn.Module):
         b = left.shape[0]
         if self.shared_backbone:
             levels, trunk = self.cnet(torch.cat([left, right], 0), dual=True)
-            fmaps = self.fnet_head(trunk)
+            fmaps = self.conv2(trunk)
         else:
             levels, _ = self.cnet(left)
             fmaps = self.fnet(torch.cat([left, right], 0))
         net = [torch.tanh(lv[0]) for lv in levels]
         context = [list(conv(torch.relu(lv[1])).chunk(3, dim=1))
-                   for conv, lv in zip(self.context_zqr, levels, strict=True)]
+                   for conv, lv in zip(self.context_zqr_convs, levels, strict=True)]
         return fmaps[:b], fmaps[b:], net, context
 
     def forward(self, left: Tensor, right: Tensor, iters: int | None = None) -> dict:
@@ -141,22 +183,29 @@ class RAFTStereo(nn.Module):
         check_pair(left, right, "raft_stereo")
         if iters is None:
             iters = self.iters if self.training else self.test_iters
-        fl, fr, net, context = self.encode(left * 2 - 1, right * 2 - 1)
+        fl, fr, net, context = self.encode(to_signed(left), to_signed(right))
         pyramid = CorrPyramid1D(fl, fr, self.corr_levels, self.corr_radius)
         n = self.n_gru_layers
-        disp = fl.new_zeros(fl.shape[0], 1, fl.shape[2], fl.shape[3])  # px at 1/factor
+        b, _, h, w = fl.shape
+        coords0 = torch.arange(w, device=fl.device, dtype=torch.float32).view(1, 1, 1, w)
+        coords1 = coords0.expand(b, 1, h, w)  # x of the match in the right view (1/factor px)
+        zeros = fl.new_zeros(b, 1, h, w, dtype=torch.float32)  # the flow's vertical channel
         iterates = []
         for itr in range(iters):
-            disp = disp.detach()
-            corr = pyramid.lookup(disp)  # [B, L (2r+1), h, w]
+            coords1 = coords1.detach()
+            corr = pyramid.lookup_at(coords1)  # [B, L (2r+1), h, w]
+            flow = torch.cat([coords1 - coords0, zeros], dim=1)  # (-d, 0)
             if self.slow_fast and n == 3:
-                net, _ = self.update(net, context, level0=False, level1=False, update=False)
+                net, _ = self.update_block(net, context, level0=False, level1=False,
+                                           update=False)
             if self.slow_fast and n >= 2:
-                net, _ = self.update(net, context, level0=False, level2=n == 3, update=False)
-            net, delta = self.update(net, context, corr, disp)
-            disp = disp + delta
+                net, _ = self.update_block(net, context, level0=False, level2=n == 3,
+                                           update=False)
+            net, delta = self.update_block(net, context, corr, flow)
+            coords1 = coords1 + delta[:, :1]  # the vertical delta is dropped (epipolar)
             if not self.training and itr < iters - 1:
                 continue
-            up = convex_upsample(disp, 0.25 * self.mask_head(net[0]), self.factor)
-            iterates.append(clamp_disp(up, self.max_disp))
+            mask = 0.25 * self.update_block.mask_of(net[0])
+            flow_up = convex_upsample(coords1 - coords0, mask, self.factor)
+            iterates.append(-flow_up)
         return disp_output(iterates[-1], [iterates[-1]], iterates)
