@@ -18,6 +18,7 @@ import csv
 import hashlib
 import io
 import json
+import os
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -61,9 +62,43 @@ def write_part(directory: Path, rows: list[dict[str, Any]]) -> Path:
     return path
 
 
+QUARANTINE = "quarantine"
+
+
+def quarantine_foreign_parts(views_dir: Path) -> list[dict[str, str]]:
+    """Move every ``views_dir`` Parquet file that is not a readable view part (corrupt, not
+    Parquet, another schema) to ``OUTPUT/quarantine/`` and return an error row for each. Its
+    samples then count as missing, so this run generates them again. Call it holding the
+    folder's lease (a live job's part is never half-visible: parts are renamed into place)."""
+    rows: list[dict[str, str]] = []
+    if not views_dir.is_dir():
+        return rows
+    wanted = set(VIEW_SCHEMA.names)
+    for f in part_files(views_dir):
+        try:
+            names = set(pq.read_schema(f).names)
+            problem = "" if wanted <= names else (
+                f"not a view part: it lacks the columns {sorted(wanted - names)}")
+            if not problem:
+                pq.read_table(f, columns=["sample_id", "view", "params_key"])
+        except (pa.ArrowException, OSError) as exc:
+            problem = f"unreadable Parquet ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
+        if not problem:
+            continue
+        target = views_dir.parent / QUARANTINE / f.name
+        while target.exists():
+            target = target.with_name(f"{target.stem}.again{target.suffix}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(f, target)
+        rows.append({"sample_id": "", "stage": "quarantine",
+                     "message": f"views/{f.name}: {problem}; moved to {QUARANTINE}/{target.name}, "
+                                f"its samples are generated again"})
+    return rows
+
+
 def views_on_disk(views_dir: Path) -> dict[tuple[str, str], list[str]]:
     """(sample_id, view) -> the params_key of every row that holds it (more than one = a
-    duplicate)."""
+    duplicate). Run :func:`quarantine_foreign_parts` first: an unreadable part raises here."""
     out: dict[tuple[str, str], list[str]] = {}
     if not views_dir.is_dir():
         return out
@@ -74,26 +109,34 @@ def views_on_disk(views_dir: Path) -> dict[tuple[str, str], list[str]]:
     return out
 
 
-def remove_duplicate_views(views_dir: Path) -> int:
-    """Keep one row per ``(sample_id, view)`` (the first, in part-name order): parts holding a
-    pair already seen are rewritten without it (atomically) or removed when nothing is left.
-    Returns the number of rows removed."""
+def remove_duplicate_views(views_dir: Path, keys: dict[str, str] | None = None) -> int:
+    """Keep one row per ``(sample_id, view)``: the first (in part-name order) made with this
+    run's recipe (``keys``: view -> params_key), else the first. Parts holding a row not kept
+    are rewritten without it (atomically) or removed when nothing is left. Returns the number
+    of rows removed."""
     if not views_dir.is_dir():
         return 0
-    seen: set[tuple[str, str]] = set()
-    removed = 0
+    keys = keys or {}
+    rows: list[tuple[Path, list[tuple[tuple[str, str], str]]]] = []
+    keeper: dict[tuple[str, str], tuple[Path, int]] = {}
+    best_matches: dict[tuple[str, str], bool] = {}
     for f in part_files(views_dir):
-        ids = pq.read_table(f, columns=["sample_id", "view"])
-        pairs = list(zip(ids.column("sample_id").to_pylist(), ids.column("view").to_pylist()))
-        keep, here = [], set()
-        for i, pair in enumerate(pairs):
-            if pair not in seen and pair not in here:
-                here.add(pair)
-                keep.append(i)
-        seen.update(here)
-        if len(keep) == len(pairs):
+        t = pq.read_table(f, columns=["sample_id", "view", "params_key"])
+        here = list(zip(zip(t.column("sample_id").to_pylist(), t.column("view").to_pylist()),
+                        t.column("params_key").to_pylist()))
+        rows.append((f, here))
+        for i, (pair, key) in enumerate(here):
+            best = keeper.get(pair)
+            matches = keys.get(pair[1]) == key
+            if best is None or (matches and not best_matches.get(pair, False)):
+                keeper[pair] = (f, i)
+                best_matches[pair] = matches
+    removed = 0
+    for f, here in rows:
+        keep = [i for i, (pair, _) in enumerate(here) if keeper[pair] == (f, i)]
+        if len(keep) == len(here):
             continue
-        removed += len(pairs) - len(keep)
+        removed += len(here) - len(keep)
         if keep:
             _write_table(pq.read_table(f).take(pa.array(keep)), f)
         else:
@@ -156,6 +199,8 @@ class Summary:
     aborted: str = ""  # why the pipeline stopped early ("" = it ran to the end)
     workers: dict[str, int] = field(default_factory=dict)  # actor (node:pid) -> samples written
     stages: dict[str, float] = field(default_factory=dict)  # seconds per phase (stage_seconds)
+    # the inference conventions the views were made with (Conventions.describe)
+    conventions: dict[str, Any] = field(default_factory=dict)
 
     @property
     def views_per_s(self) -> float:
@@ -172,6 +217,10 @@ class Summary:
         lines = [self.line(),
                  f"views:    {self.output}/views   (Parquet, one row per sample and view)",
                  f"pictures: {self.output}/pictures"]
+        if self.conventions:
+            c = self.conventions
+            pad = f", padded to {c['pad_to']}" if isinstance(c.get("pad_to"), list) else ""
+            lines.append(f"conventions: {c.get('name')}{pad}")
         if self.workers:
             shares = ", ".join(f"{w}: {n}" for w, n in sorted(self.workers.items()))
             lines.append(f"actors:   {len(self.workers)} ({shares} samples)")

@@ -1,0 +1,54 @@
+"""What a generation job finds in its output folder: foreign or corrupt parts are quarantined
+(and their samples generated again), duplicates keep the row of this run's recipe."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from dms_ray.generate.outputs import (
+    QUARANTINE,
+    quarantine_foreign_parts,
+    remove_duplicate_views,
+    views_on_disk,
+    write_part,
+)
+
+
+def _row(sid: str, view: str, key: str = "k") -> dict:
+    return {"sample_id": sid, "view": view, "position": -1.0, "image": b"png", "height": 1,
+            "width": 1, "generator": "g", "steps": 1, "scheduler": "ddim", "seed": 0,
+            "params_key": key}
+
+
+def test_foreign_and_corrupt_parts_are_quarantined_with_an_error_row_each(tmp_path):
+    views = tmp_path / "views"
+    good = write_part(views, [_row("s1", "ll")])
+    (views / "part-corrupt.parquet").write_bytes(b"PAR1 not really")
+    pq.write_table(pa.table({"x": [1, 2]}), views / "part-foreign.parquet")  # another schema
+    rows = quarantine_foreign_parts(views)
+    assert sorted(r["message"].split(":")[0] for r in rows) == [
+        "views/part-corrupt.parquet", "views/part-foreign.parquet"]
+    assert all(r["stage"] == "quarantine" and "generated again" in r["message"] for r in rows)
+    assert "lacks the columns" in next(r for r in rows if "foreign" in r["message"])["message"]
+    assert sorted(p.name for p in (tmp_path / QUARANTINE).iterdir()) == [
+        "part-corrupt.parquet", "part-foreign.parquet"]
+    assert list(views.glob("*.parquet")) == [good]
+    assert views_on_disk(views) == {("s1", "ll"): ["k"]}  # readable again: no ArrowInvalid
+    # a second foreign file of the same name does not overwrite the first in quarantine
+    (views / "part-corrupt.parquet").write_bytes(b"garbage again")
+    assert len(quarantine_foreign_parts(views)) == 1
+    assert len(list((tmp_path / QUARANTINE).iterdir())) == 3
+
+
+def test_duplicate_cleanup_keeps_the_row_of_this_runs_recipe(tmp_path):
+    # part names sort "old" first: the old cleanup kept the old recipe's row whatever it was
+    write_part(tmp_path, [_row("s1", "ll", "old"), _row("s2", "ll", "old")]).rename(
+        tmp_path / "part-0.parquet")
+    write_part(tmp_path, [_row("s1", "ll", "new")]).rename(tmp_path / "part-1.parquet")
+    assert remove_duplicate_views(tmp_path, keys={"ll": "new"}) == 1
+    assert views_on_disk(tmp_path) == {("s1", "ll"): ["new"], ("s2", "ll"): ["old"]}
+    # with no row of this recipe, the first is kept as before
+    write_part(tmp_path, [_row("s2", "ll", "other")]).rename(tmp_path / "part-2.parquet")
+    assert remove_duplicate_views(tmp_path, keys={"ll": "new"}) == 1
+    assert views_on_disk(tmp_path)[("s2", "ll")] == ["old"]
