@@ -345,3 +345,67 @@ def test_loss_kernel_choice_is_checked() -> None:
     ref, _ = min_reprojection_loss(left.double(), {1.0: views[1.0].double()}, disp.double(),
                                    kernel="torch")
     assert auto.item() == ref.item()
+
+
+# ---------------------------------------------------------------------------------------------
+# PASMnet's own objective with DMS views: the minimum replaces L_P (issue 28)
+# ---------------------------------------------------------------------------------------------
+
+
+def _fake_pasmnet_out(disp: torch.Tensor, valid: torch.Tensor) -> dict:
+    """A training-mode PASMnet output with uniform attention maps at one 1/4 scale."""
+    b, _, h, w = disp.shape
+    att = torch.full((b, h // 4, w // 4, w // 4), 4.0 / w)
+    ones = torch.ones(b, 1, h // 4, w // 4)
+    return {"disp": disp, "valid_mask": valid,
+            "pam": {"att": [(att, att)] * 3, "att_cycle": [(att, att)] * 3,
+                    "valid": [(ones, ones)] * 3}}
+
+
+def test_pasmnet_dms_minimum_replaces_its_photometric_term():
+    """With r alone the minimum is PASMnet's L_P; with views it stands in L_P's place: the
+    total is the r-only total minus L_P plus the minimum (the old code added the minimum on
+    top of L_P, so r counted twice)."""
+    from dms_ray.depth.backbones.pasmnet_losses import (
+        min_photometric_loss,
+        pasmnet_loss,
+        photometric_loss,
+    )
+
+    d = 2.0
+    left, right, ll = (_smooth_scene(d, s, 16, 32) for s in (0.0, 1.0, -1.0))
+    disp = torch.full((1, 1, 16, 32), d)
+    valid = torch.ones(1, 1, 16, 32)
+    valid[..., :3] = 0  # the right view does not see the first columns
+    l_p = photometric_loss(left, right, disp, valid)
+    torch.testing.assert_close(min_photometric_loss(left, {1.0: right}, disp, valid), l_p)
+    out = _fake_pasmnet_out(disp, valid)
+    r_only, logs_r = pasmnet_loss(out, left, right)
+    with_views, logs_v = pasmnet_loss(out, left, right, views={1.0: right, -1.0: ll})
+    l_min = min_photometric_loss(left, {1.0: right, -1.0: ll}, disp, valid)
+    torch.testing.assert_close(with_views, r_only - l_p + l_min)
+    assert logs_v["photometric"] == pytest.approx(float(l_min)) == logs_v["dms_min"]
+    assert "dms_min" not in logs_r
+    # the masked-out columns of r are covered by ll (exact there): never above r's masked L_P
+    assert float(l_min) <= float(l_p) + 1e-7
+    with pytest.raises(ValueError, match="right view"):
+        pasmnet_loss(out, left, right, views={-1.0: ll, 2.0: ll})
+
+
+def test_train_step_pasmnet_kind_counts_r_once():
+    """depth_loss with loss.kind=pasmnet and DMS views: the photometric term is the minimum
+    alone (not L_P + minimum)."""
+    from dms_ray.depth.backbones.pasmnet_losses import min_photometric_loss, pasmnet_loss
+    from dms_ray.depth.config import LossConfig
+    from dms_ray.depth.step import _pasmnet_loss
+
+    d = 2.0
+    left, right, rr = (_smooth_scene(d, s, 16, 32) for s in (0.0, 1.0, 2.0))
+    disp = torch.full((1, 1, 16, 32), d)
+    valid = torch.ones(1, 1, 16, 32)
+    out = _fake_pasmnet_out(disp, valid)
+    total, logs = _pasmnet_loss(out, left, {1.0: right, 2.0: rr}, LossConfig(kind="pasmnet"))
+    r_only, logs_r = pasmnet_loss(out, left, right)
+    l_min = min_photometric_loss(left, {1.0: right, 2.0: rr}, disp, valid)
+    torch.testing.assert_close(total, r_only - logs_r["photometric"] + l_min)
+    assert logs["loss"] == pytest.approx(float(total))

@@ -209,17 +209,45 @@ def test_occlusion_fraction_known_answer() -> None:
         OcclusionFilter(1.5)
 
 
-def make_flyingthings(root: Path) -> None:
-    """frames_finalpass/TRAIN/A/0000/left|right/000N.png + disparity/.../000N.pfm: pair 6 is
+def make_flyingthings(root: Path, split: str = "TRAIN") -> None:
+    """frames_finalpass/SPLIT/A/0000/left|right/000N.png + disparity/.../000N.pfm: pair 6 is
     40 % hidden, pair 7 entirely out of frame (d = 10 on a width of 8)."""
     rng = np.random.default_rng(1)
     dl, dr = occlusion_pair()
     far = np.full((2, 8), 10.0, np.float32)
     for stem, (left, right) in (("0006", (dl, dr)), ("0007", (far, far))):
         for side, disp in (("left", left), ("right", right)):
-            write_image(root / "frames_finalpass/TRAIN/A/0000" / side / f"{stem}.png",
+            write_image(root / f"frames_finalpass/{split}/A/0000" / side / f"{stem}.png",
                         rng.integers(0, 256, (2, 8, 3), np.uint8))
-            write_pfm(root / "disparity/TRAIN/A/0000" / side / f"{stem}.pfm", disp)
+            write_pfm(root / f"disparity/{split}/A/0000" / side / f"{stem}.pfm", disp)
+
+
+def test_occlusion_filter_never_drops_test_pairs(tmp_path: Path) -> None:
+    """The paper's > 80 % occlusion rule is for training data: FlyingThings3D TEST keeps the
+    fully hidden pair, with the default and with an explicit limit; TRAIN drops it."""
+    from dms_ray.data.prep_rules import is_test_pair
+
+    data = tmp_path / "ft3d"
+    make_flyingthings(data, "TEST")
+    base = {"dataset": "flyingthings3d", "root": str(data), "split": "TEST", "progress": False}
+    for i, limit in enumerate((None, 0.3)):
+        report = make_shards(MakeShardsConfig(output=str(tmp_path / f"t{i}"),
+                                              max_occlusion=limit, **base))
+        assert report.num_written == 2 and report.dropped == []
+    make_flyingthings(data, "TRAIN")
+    train = make_shards(MakeShardsConfig(output=str(tmp_path / "train"),
+                                         **{**base, "split": "TRAIN"}))
+    assert train.num_written == 1
+    for split, sid, test in (("TEST", "flyingthings3d/TEST/A/0000/0006", True),
+                             ("sceneflow_test", "flyingthings3d/TEST/A/0000/0006", True),
+                             ("MPI_Test", "sintel/final/alley_1/frame_0001", True),
+                             ("testing", "kitti2015/testing/000001_10", True),
+                             ("TRAIN", "flyingthings3d/TRAIN/A/0000/0006", False),
+                             ("sceneflow_training", "flyingthings3d/TRAIN/A/0000/0006", False),
+                             ("contest", "generic/contest", False)):
+        ref = dataclasses.replace(open_layout("flyingthings3d", data).list_refs()[0],
+                                  split=split, sample_id=sid)
+        assert is_test_pair(ref) is test, split
 
 
 def test_make_shards_drops_occluded_flyingthings_pairs(tmp_path: Path) -> None:
@@ -259,12 +287,13 @@ def test_shipped_split_files_parse_count_and_are_disjoint(tmp_path: Path) -> Non
     val = [f[0] for f in lines if f[1:] == ["val"]]
     assert (len(lines), len(train), len(val)) == (200, 160, 40)
     assert not set(train) & set(val)
-    assert train == [f"{i:06d}_10" for i in range(160)]  # first 160 / last 40, image order
-    assert val == [f"{i:06d}_10" for i in range(160, 200)]
+    # the DMS authors' rule (conf/splits/dms/kitti_2015_val.txt): val = every 5th frame
+    assert val == [f"{i:06d}_10" for i in range(0, 200, 5)]
+    assert sorted(train + val) == [f"{i:06d}_10" for i in range(200)]
     (tmp_path / "training" / "image_2").mkdir(parents=True)
     refs = open_layout("kitti2015", tmp_path, "kitti2015/train160_val40").list_refs()  # by name
-    assert [(r.sample_id, r.split) for r in refs[159:161]] == [
-        ("kitti2015/training/000159_10", "train"), ("kitti2015/training/000160_10", "val")]
+    assert [(r.sample_id, r.split) for r in refs[:2]] == [
+        ("kitti2015/training/000000_10", "val"), ("kitti2015/training/000001_10", "train")]
     # a split file without labels names its rows by its stem; a third field is refused
     own = tmp_path / "mine.txt"
     own.write_text("000003\n000004_10 val\n")

@@ -127,9 +127,11 @@ def test_sgm_right_disparity_by_flipping():
 def test_seed_statistics_known_answers():
     a, b = summarize([1.0, 2.0, 3.0]), summarize([5.0, 6.0, 7.0])
     assert (a.mean, a.std, a.n) == (2.0, 1.0, 3)
-    d = difference(a, b)  # Welch: se = sqrt(2/3), df = 4, t = 2.776
+    d = difference(a, b)  # Welch: se = sqrt(2/3), df = 4, t = 2.7764451051977987 (exact)
     assert d.diff == 4.0 and d.relative == 2.0
-    np.testing.assert_allclose([d.lo, d.hi], [4 - 2.776 * np.sqrt(2 / 3), 4 + 2.776 * np.sqrt(2 / 3)])
+    t = 2.7764451051977987
+    np.testing.assert_allclose([d.lo, d.hi], [4 - t * np.sqrt(2 / 3), 4 + t * np.sqrt(2 / 3)],
+                               rtol=1e-12)
     assert lower_verdict(b, a) == "lower" and lower_verdict(a, b) == "higher"
     assert lower_verdict(a, summarize([1.1, 2.1, 2.9])) == "within noise"
     assert lower_verdict(summarize([2.0]), summarize([1.0])) == "n < 2"
@@ -164,11 +166,12 @@ def test_training_jobs_share_the_r_only_run_per_seed():
 def test_convergence_verdict_compares_the_longer_runs_beyond_the_noise():
     """Known answers: longer runs lower beyond the seed spread = still improving; within it =
     no gain beyond the noise; the claim line names the verdict, both EPEs and the change."""
-    from dms_ray.reproduce.tables import convergence_claims, convergence_rows, row_summaries
+    from dms_ray.reproduce.tables import convergence_claims, convergence_rows
+    from dms_ray.reproduce.verdicts import row_runs
 
-    def results(short: list[float], long: list[float]) -> dict:
+    def results(short: list[float], long: list[float], long_steps: int = 200) -> dict:
         out = {}
-        for steps, epes in ((0, short), (200, long)):
+        for steps, epes in ((0, short), (long_steps, long)):
             for seed, e in enumerate(epes):
                 job = job_for("gwcnet", "oracle", ("r",), seed, steps)
                 out[job.key] = {"key": job.key, "row": job.row, "seed": seed,
@@ -179,14 +182,23 @@ def test_convergence_verdict_compares_the_longer_runs_beyond_the_noise():
 
     improving = results([2.0, 2.1, 1.9], [1.0, 1.1, 0.9])
     flat = results([2.0, 2.1, 1.9], [2.05, 1.9, 2.0])
-    assert convergence_rows(row_summaries(improving), ["gwcnet"], 100, 200)[0][3] == "still improving"
-    assert convergence_rows(row_summaries(flat), ["gwcnet"], 100, 200)[0][3] == \
-        "no gain beyond the noise"
+    assert convergence_rows(row_runs(improving), ["gwcnet"], 100, 200)[0][4] == "still improving"
+    word = convergence_rows(row_runs(flat), ["gwcnet"], 100, 200)[0][4]
+    assert word.startswith("converged (within noise, MDE ") and word.endswith(" %)")
+    # at 1.5x the steps "within noise" is not called converged
+    at_1_5 = convergence_rows(row_runs(results([2.0, 2.1, 1.9], [2.05, 1.9, 2.0], 300)),
+                              ["gwcnet"], 200, 300)[0][4]
+    assert at_1_5.startswith("no gain beyond the noise at 1.5× the steps (MDE ")
     line = convergence_claims(flat, ["gwcnet"], 100, 200)[0]
-    assert "no gain beyond the noise" in line and "2.000 ± 0.100" in line and "200 steps" in line
-    assert "mean −0.8 %" in line  # (2.05 + 1.9 + 2.0) / 3 = 1.983 against 2.0
+    assert "converged (within noise" in line and "2.000 ± 0.100" in line and "200 steps" in line
+    assert "mean change −0.8 %" in line  # (2.05 + 1.9 + 2.0) / 3 = 1.983 against 2.0
     one_seed = results([2.0], [1.0])
-    assert convergence_rows(row_summaries(one_seed), ["gwcnet"], 100, 200)[0][3] == "n < 2"
+    assert convergence_rows(row_runs(one_seed), ["gwcnet"], 100, 200)[0][4] == "n < 2"
+    # paired: a shift the same on every seed is beyond the noise although the seeds' spread
+    # (Welch, unpaired) would hide it
+    shifted = results([2.0, 2.4, 1.6], [1.9, 2.3, 1.5])
+    assert convergence_rows(row_runs(shifted), ["gwcnet"], 100, 200)[0][4] == "still improving"
+    assert lower_verdict(summarize([2.0, 2.4, 1.6]), summarize([1.9, 2.3, 1.5])) == "within noise"
 
 
 def test_source_visibility_from_the_left_is_masks_for():
@@ -356,6 +368,87 @@ def test_training_curves_come_from_the_r_only_runs_alone(tmp_path) -> None:
     assert [r["seed"] for r in curves["gwcnet"]] == [0, 1]
     assert all(r["row"].endswith("-none-r") for runs in curves.values() for r in runs)
     claims = convergence_claims(results, ["gwcnet", "stereonet"])
-    assert "gwcnet converged" in claims[0] and ": yes" in claims[0] and "2 seed(s)" in claims[0]
-    assert "stereonet converged" in claims[1] and ": no" in claims[1]
+    assert "gwcnet: validation curve flat" in claims[0] and ": yes;" in claims[0]
+    assert "2 seed(s)" in claims[0] and "stereonet" in claims[1] and ": no;" in claims[1]
+    # without longer runs nothing is called converged
+    assert not any("converged" in c.replace("not called converged", "") for c in claims)
     assert plot_curves(results, tmp_path / "curves.png").stat().st_size > 0
+
+
+# --------------------------------------------------------------------------------------------
+# the paired design: one seed's rows share init and batch order (issue 28)
+# --------------------------------------------------------------------------------------------
+
+
+def test_rows_of_a_seed_share_initial_weights_and_batch_order(tmp_path, monkeypatch):
+    """Two rows of one backbone and seed (r only; + generated ll, rr) get the same initial
+    weights and the same batches; another seed differs. The generated-view join may return
+    rows in any order (Arrow's hash join does on many batches): simulated by reversing it."""
+    import torch
+
+    import dms_ray.depth.data as depth_data
+    from dms_ray.config import load_config
+    from dms_ray.data.synthetic_set import write_synthetic_shards
+    from dms_ray.data.views_io import write_oracle_views
+    from dms_ray.depth.config import DepthConfig
+    from dms_ray.depth.data import load_tables, table_batches
+    from dms_ray.depth.loop import build_model
+
+    work = tmp_path / "work"
+    write_synthetic_shards(work / "shards", 12, 16, 32, seed=3, val_fraction=0.2)
+    write_oracle_views(work / "shards", work / "views", ["ll", "rr"])
+    real_join = depth_data.join_views
+    monkeypatch.setattr(depth_data, "join_views",
+                        lambda *a, **k: real_join(*a, **k).take(list(range(9, -1, -1))))
+    cfg = make_config(quick=False, overrides=["backbones=[stereonet]", "train_seeds=[0, 1]"])
+
+    def setup(views: tuple[str, ...], seed: int) -> tuple[list[list[str]], dict]:
+        job = job_for("stereonet", "generated", views, seed)
+        dcfg = load_config(DepthConfig, Path("conf/depth/synthetic_tiny.yaml"),
+                           depth_overrides(cfg, job, work))
+        train, _, _ = load_tables(dcfg)
+        batches = table_batches(train, dcfg.train.batch_size, dcfg.train.seed)
+        order = [[r["sample_id"] for r in next(batches)] for _ in range(5)]
+        with torch.random.fork_rng(devices=[]):  # as dms_ray.depth.loop._build_training
+            torch.manual_seed(dcfg.train.seed)
+            weights = build_model(dcfg).state_dict()
+        return order, weights
+
+    base_order, base_w = setup(("r",), 0)
+    row_order, row_w = setup(("r", "ll", "rr"), 0)
+    other_order, other_w = setup(("r", "ll", "rr"), 1)
+    assert row_order == base_order and other_order != base_order
+    assert all(torch.equal(base_w[k], row_w[k]) for k in base_w)
+    assert not all(torch.equal(base_w[k], other_w[k]) for k in base_w)
+
+
+def test_pasmnet_rows_train_with_its_own_objective_and_five_seeds_by_default():
+    cfg = make_config(quick=False)
+    assert cfg.train_seeds == (0, 1, 2, 3, 4)
+    pasm = depth_overrides(cfg, job_for("pasmnet", "oracle", ("r", "c")), Path("/w"))
+    assert "loss.kind=pasmnet" in pasm
+    assert not any(o.startswith("loss.kind") for o in
+                   depth_overrides(cfg, job_for("stereonet", "oracle", ("r", "c")), Path("/w")))
+
+
+def test_page_regenerates_from_results_json_with_paired_verdicts():
+    """The shipped results.json renders again (older files lack the run record); the summary
+    lists holds / within noise (with an MDE) / reversed, and nothing is called converged
+    except by the paired test at twice the steps."""
+    from dms_ray.reproduce.page import page_from_numbers
+    from dms_ray.reproduce.verdicts import readme_summary
+
+    numbers = json.loads(Path("docs/results/results.json").read_text())
+    page = page_from_numbers(numbers)
+    for header in SECTIONS.values():
+        assert header + "\n" in page, header
+    claims = page.split(SECTIONS["verdicts"])[1].split(SECTIONS["views"])[0]
+    assert "**Holds**" in claims and "**Within noise**" in claims and "**Reversed**" in claims
+    assert re.search(r"within noise \(MDE \d+\.\d %\)|MDE \d+\.\d %", claims)
+    assert "Welch" not in claims
+    verdicts = [ln for ln in page.splitlines() if "**converged" in ln]
+    assert verdicts and all("**converged (within noise, MDE" in ln for ln in verdicts)
+    assert "converged (within noise)**" not in page  # the old, untested wording
+    text = readme_summary(numbers)
+    assert text.startswith("Stage 2 at small scale") and "EPE All" in text
+    assert "**Holds**" in text and "MDE" in text

@@ -14,8 +14,8 @@ model:
 data:
   crop: [384, 1248]
   full_frame: true        # whole frames padded to 384x1248 (make shards at that size)
-  train_split: all        # the kitti_raw layout's split; validate on KITTI 2015 shards given
-  val_split: training     # beside them: --data RAW_SHARDS,KITTI15_SHARDS
+  train_split: all        # the kitti_raw layout's split; validate on the KITTI 2015 val rows
+  val_split: val          # (--split kitti2015/train160_val40): --data RAW_SHARDS,KITTI15_SHARDS
 train:
   max_steps: 27000     # the paper's epochs on KITTI raw at batch 16: about 27 k steps
   batch_size: 2

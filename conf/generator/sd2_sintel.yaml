@@ -13,8 +13,8 @@ model:
 data:
   crop: [440, 1024]
   full_frame: true        # whole frames padded to 440x1024 (make shards at that size)
-  train_split: training   # Sintel's stereo release has training data only (val.max_samples
-  val_split: training     # of them are validated)
+  train_split: MPI_Train  # the DMS authors' 9:1 split of Sintel's training frames
+  val_split: MPI_Test     # (--split dms/MPI_Train, dms/MPI_Test): --data TRAIN_SHARDS,TEST_SHARDS
 train:
   max_steps: 3000     # the paper's epochs on Sintel at batch 16: about 3 k steps
   batch_size: 2

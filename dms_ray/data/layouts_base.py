@@ -8,6 +8,7 @@ pair-matching helpers, split files, and the :class:`Layout` base class the concr
 
 from __future__ import annotations
 
+import gzip
 import logging
 import os
 from collections.abc import Callable, Iterable, Iterator
@@ -177,29 +178,52 @@ def _orphan_rights(lefts: Iterable[str], rights: Iterable[str], right_dir: Path)
 SPLITS_DIR = Path(__file__).resolve().parents[2] / "conf" / "splits"
 
 
+# what a shipped split file's name may end with (the authors' lists: .txt, .list; gzipped)
+SPLIT_SUFFIXES = ("", ".txt", ".txt.gz", ".list", ".list.gz", ".gz")
+
+
 def find_split_file(split: str, root: Path) -> Path | None:
     """The split file ``split`` names: a path as given, one under the dataset ``root``, or a
-    file shipped in ``conf/splits/`` (``NAME`` or ``NAME.txt``); ``None`` if none exists."""
-    for candidate in (Path(split), root / split, SPLITS_DIR / split, SPLITS_DIR / f"{split}.txt"):
+    file shipped in ``conf/splits/`` (``NAME`` plus one of :data:`SPLIT_SUFFIXES`, e.g.
+    ``dms/kitti_raw_val`` for ``dms/kitti_raw_val.txt.gz``); ``None`` if none exists."""
+    for candidate in (Path(split), root / split,
+                      *(SPLITS_DIR / f"{split}{suffix}" for suffix in SPLIT_SUFFIXES)):
         if candidate.is_file():
             return candidate
     return None
 
 
+def split_stem(path: Path) -> str:
+    """A split file's name without ``.gz`` and its suffix: the ``split`` column's value."""
+    name = path.name.removesuffix(".gz")
+    return PurePosixPath(name).stem
+
+
+def _inside_root(entry: str) -> bool:
+    return not (entry.startswith(("/", "\\")) or ".." in PurePosixPath(entry.replace("\\", "/")).parts
+                or not entry.isprintable())
+
+
 def read_split_file(path: str | Path) -> list[list[str]]:
-    """Whitespace-split fields of each non-empty, non-``#`` line of a split file."""
+    """Whitespace-split fields of each non-empty, non-``#`` line of a split file (plain text,
+    or gzipped when the name ends with ``.gz``). Every field that names a file must stay
+    under the dataset root: an absolute path, ``..`` or a control character is refused."""
     path = Path(path)
     try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
+        if path.name.endswith(".gz"):
+            with gzip.open(path, "rt", encoding="utf-8") as f:
+                text = f.read()
+        else:
+            text = path.read_text()
+    except (OSError, EOFError, UnicodeDecodeError) as exc:
         raise LayoutError(f"{path}: cannot read split file: {exc}") from exc
+    lines = text.splitlines()
     rows = [ln.split() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
     for row in rows:  # an entry names files under the dataset root: it must stay there
-        entry = row[0]
-        if (entry.startswith(("/", "\\")) or ".." in PurePosixPath(entry.replace("\\", "/")).parts
-                or not entry.isprintable()):
-            raise LayoutError(f"{path}: split entry {ascii(entry)} leaves the dataset root "
-                              f"(absolute, '..' or a control character): refused")
+        for entry in row:
+            if not _inside_root(entry):
+                raise LayoutError(f"{path}: split entry {ascii(entry)} leaves the dataset root "
+                                  f"(absolute, '..' or a control character): refused")
     return rows
 
 
@@ -239,7 +263,7 @@ class Layout:
     def split_name(self) -> str:
         """The value of the ``split`` column: the subset name, or the split file's stem."""
         if self.split_file is not None:
-            return self.split_file.stem
+            return split_stem(self.split_file)
         return self.split or ""
 
     def _require_dir(self, path: Path) -> Path:

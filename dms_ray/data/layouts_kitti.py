@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator, Mapping
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import ClassVar
 
 from dms_ray.data.kitti_mapping import RawFrame, drive_key
@@ -26,7 +26,9 @@ class _KittiBenchmark(Layout):
     default_split = "training"
     # a text file of frame ids (``000010`` or ``000010_10``), each optionally followed by the
     # split it belongs to (``000160_10 val``: the ``split`` column; default the file's stem), so
-    # one file and one shard folder hold a train / val split (conf/splits/kitti2015/)
+    # one file and one shard folder hold a train / val split (conf/splits/kitti2015/); or the
+    # DMS authors' lists (conf/splits/dms/kitti_2015_*.txt): ``LEFT [RIGHT [DISP]]`` paths
+    # relative to the dataset root (``training/image_2/000001_10.png ...``)
     accepts_split_file = True
     left_dir: ClassVar[str] = ""
     right_dir: ClassVar[str] = ""
@@ -49,11 +51,14 @@ class _KittiBenchmark(Layout):
         if self.split_file is not None:
             frames = []
             for lineno, fields in enumerate(read_split_file(self.split_file), 1):
+                if "/" in fields[0]:  # the authors' format: paths under the root
+                    yield self._listed_ref(fields, lineno)
+                    continue
                 fid = fields[0].removesuffix(".png")
                 fid = fid if "_" in fid else f"{fid}_10"
                 if len(fields) > 2:
-                    raise LayoutError(f"{self.split_file}:{lineno}: expected 'FRAME_ID [SPLIT]', "
-                                      f"got {' '.join(fields)!r}")
+                    raise LayoutError(f"{self.split_file}:{lineno}: expected 'FRAME_ID [SPLIT]' "
+                                      f"or 'LEFT [RIGHT [DISP]]', got {' '.join(fields)!r}")
                 if len(fields) == 2:
                     labels[fid] = fields[1]
                 frames.append(fid)
@@ -71,6 +76,30 @@ class _KittiBenchmark(Layout):
                 disp_left=str(disp_dir / f"{fid}.png") if has_gt else None,
                 disp_kind="kitti",
             )
+
+
+    def _listed_ref(self, fields: list[str], lineno: int) -> SampleRef:
+        """A line of the authors' lists: ``SUBSET/LEFT_DIR/ID.png [RIGHT [DISP]]`` under the
+        root; a missing right image is the left's in the right folder, a missing disparity
+        the GT folder's (``gt=``) when the subset has one."""
+        if len(fields) > 3:
+            raise LayoutError(f"{self.split_file}:{lineno}: expected 'LEFT [RIGHT [DISP]]', "
+                              f"got {' '.join(fields)!r}")
+        left = Path(fields[0])
+        subset, fid = left.parts[0], left.stem
+        if len(left.parts) != 3 or subset not in self.splits or left.parts[1] != self.left_dir:
+            raise LayoutError(f"{self.split_file}:{lineno}: {fields[0]!r} is not "
+                              f"{'|'.join(self.splits)}/{self.left_dir}/FRAME.png of {self.name}")
+        base = self.root / subset
+        right = self.root / fields[1] if len(fields) > 1 else base / self.right_dir / left.name
+        if len(fields) > 2:
+            disp: Path | None = self.root / fields[2]
+        else:
+            gt = base / self.gt_dirs[self.gt]
+            disp = gt / left.name if gt.is_dir() else None
+        return SampleRef(sample_id=f"{self.name}/{subset}/{fid}", dataset=self.name,
+                         split=self.split_name, left=str(self.root / left), right=str(right),
+                         disp_left=None if disp is None else str(disp), disp_kind="kitti")
 
 
 class Kitti2012Layout(_KittiBenchmark):
@@ -105,8 +134,10 @@ class KittiRawLayout(Layout):
     """KITTI raw: ``DATE/DATE_drive_XXXX_sync/image_02/data/NNNNNNNNNN.png`` + ``image_03``.
 
     Split files are Monodepth2's (``splits/eigen_zhou/train_files.txt``): lines
-    ``DATE/DRIVE FRAME SIDE``. A stereo pair does not depend on the side, so a frame listed with
-    both ``l`` and ``r`` gives one sample (first occurrence kept, file order otherwise kept).
+    ``DATE/DRIVE FRAME SIDE``, or the DMS authors' (``conf/splits/dms/kitti_raw_*.txt.gz``):
+    one left image path per line, ``DATE/DRIVE/image_02/data/FRAME.png``. A stereo pair does
+    not depend on the side, so a frame listed with both ``l`` and ``r`` gives one sample
+    (first occurrence kept, file order otherwise kept).
     Images may be ``.png`` (raw download) or ``.jpg`` (Monodepth2's converted copy). No GT.
     """
 
@@ -139,10 +170,16 @@ class KittiRawLayout(Layout):
         if self.split_file is not None:
             seen: set[tuple[str, str]] = set()
             for lineno, fields in enumerate(read_split_file(self.split_file), 1):
-                if len(fields) < 2 or not fields[1].isdigit():
+                image = PurePosixPath(fields[0])
+                if (len(fields) == 1 and len(image.parts) == 5 and image.parts[3] == "data"
+                        and image.parts[2] in ("image_02", "image_03") and image.stem.isdigit()):
+                    key = ("/".join(image.parts[:2]), f"{int(image.stem):010d}")
+                elif len(fields) < 2 or not fields[1].isdigit():
                     raise LayoutError(f"{self.split_file}:{lineno}: expected 'DATE/DRIVE FRAME "
-                                      f"[l|r]', got {' '.join(fields)!r}")
-                key = (fields[0].strip("/"), f"{int(fields[1]):010d}")
+                                      f"[l|r]' or 'DATE/DRIVE/image_02/data/FRAME.png', got "
+                                      f"{' '.join(fields)!r}")
+                else:
+                    key = (fields[0].strip("/"), f"{int(fields[1]):010d}")
                 if key not in seen:
                     seen.add(key)
                     yield self._frame_ref(*key)

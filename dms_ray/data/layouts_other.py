@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, ClassVar
 
 import numpy as np
@@ -20,6 +20,7 @@ from dms_ray.data.layouts_base import (
     _stems,
     _subdirs,
     load_masks,
+    read_split_file,
 )
 
 
@@ -61,6 +62,11 @@ class FlyingThings3DLayout(Layout):
     name = "flyingthings3d"
     splits = ("TRAIN", "TEST")
     default_split = "TRAIN"
+    # the DMS authors' SceneFlow lists (conf/splits/dms/sceneflow_*.gz): a left image path per
+    # line, ``.../{TRAIN,TEST}/L/SEQ/left/NNNN.png`` (their root adds ``sceneflow/`` and
+    # ``flythings3d/``; read from this layout's folders and ``render_pass``), further fields
+    # (right, disparities, occlusion) ignored: they name the same frame
+    accepts_split_file = True
 
     def __init__(self, root: str | Path, split: str | None = None,
                  render_pass: str = "finalpass") -> None:
@@ -72,7 +78,35 @@ class FlyingThings3DLayout(Layout):
                               f"got {render_pass!r}")
         self.render_pass = render_pass
 
+    def _frame_ref(self, split: str, letter: str, seq: str, stem: str) -> SampleRef:
+        seq_dir = self.root / f"frames_{self.render_pass}" / split / letter / seq
+        disp = self.root / "disparity" / split / letter / seq
+        has_gt = (self.root / "disparity" / split).is_dir()
+        return SampleRef(
+            sample_id=f"{self.name}/{split}/{letter}/{seq}/{stem}",
+            dataset=self.name,
+            split=self.split_name,
+            left=str(seq_dir / "left" / f"{stem}.png"),
+            right=str(seq_dir / "right" / f"{stem}.png"),
+            disp_left=str(disp / "left" / f"{stem}.pfm") if has_gt else None,
+            disp_right=str(disp / "right" / f"{stem}.pfm") if has_gt else None,
+        )
+
+    def _listed_refs(self) -> Iterator[SampleRef]:
+        for lineno, fields in enumerate(read_split_file(self.split_file), 1):  # type: ignore[arg-type]
+            parts = PurePosixPath(fields[0]).parts
+            at = [i for i, p in enumerate(parts) if p in self.splits]
+            if not at or len(parts) != at[-1] + 5 or parts[-2] != "left":
+                raise LayoutError(f"{self.split_file}:{lineno}: expected a left image path "
+                                  f"'.../TRAIN|TEST/L/SEQ/left/NNNN.png', got {fields[0]!r}")
+            i = at[-1]
+            yield self._frame_ref(parts[i], parts[i + 1], parts[i + 2],
+                                  PurePosixPath(parts[-1]).stem)
+
     def _refs(self) -> Iterator[SampleRef]:
+        if self.split_file is not None:
+            yield from self._listed_refs()
+            return
         frames = self._require_dir(self.root / f"frames_{self.render_pass}" / str(self.split))
         disp_root = self.root / "disparity" / str(self.split)
         has_gt = disp_root.is_dir()
@@ -103,6 +137,9 @@ class SintelLayout(Layout):
     name = "sintel"
     splits = ("training",)  # the stereo release has training data only
     default_split = "training"
+    # a list of ``SCENE/frame_NNNN.png`` lines (the DMS authors' conf/splits/dms/MPI_Train.txt,
+    # MPI_Test.txt: their 9:1 split of the training frames), read from ``training/``
+    accepts_split_file = True
     mask_dirs: ClassVar[tuple[str, ...]] = ("occlusions", "outofframe")
 
     def __init__(self, root: str | Path, split: str | None = None,
@@ -114,27 +151,39 @@ class SintelLayout(Layout):
         self.render_pass = render_pass
 
     def _refs(self) -> Iterator[SampleRef]:
-        base = self._require_dir(self.root / str(self.split))
+        base = self._require_dir(self.root / "training")
         left_root = self._require_dir(base / f"{self.render_pass}_left")
         right_root = base / f"{self.render_pass}_right"
         disp_root = base / "disparities"
         mask_roots = [(m, base / m) for m in self.mask_dirs if (base / m).is_dir()]
-        scenes = _subdirs(left_root)
-        for scene in scenes + [s for s in _subdirs(right_root) if s not in scenes]:
-            stems = list(_stems(left_root / scene, (".png",)))
-            stems += _orphan_rights(stems, _stems(right_root / scene, (".png",)), right_root / scene)
-            for stem in stems:
-                fname = f"{stem}.png"
-                yield SampleRef(
-                    sample_id=f"{self.name}/{self.render_pass}/{scene}/{stem}",
-                    dataset=self.name,
-                    split=self.split_name,
-                    left=str(left_root / scene / fname),
-                    right=str(right_root / scene / fname),
-                    disp_left=str(disp_root / scene / fname) if disp_root.is_dir() else None,
-                    disp_kind="sintel",
-                    masks=tuple((m, str(root / scene / fname)) for m, root in mask_roots),
-                )
+        if self.split_file is not None:
+            listed: list[tuple[str, str]] = []
+            for lineno, fields in enumerate(read_split_file(self.split_file), 1):
+                parts = PurePosixPath(fields[0]).parts
+                if len(parts) < 2 or not parts[-1].endswith(".png"):
+                    raise LayoutError(f"{self.split_file}:{lineno}: expected "
+                                      f"'SCENE/frame_NNNN.png', got {fields[0]!r}")
+                listed.append((parts[-2], PurePosixPath(parts[-1]).stem))
+        else:
+            scenes = _subdirs(left_root)
+            listed = []
+            for scene in scenes + [s for s in _subdirs(right_root) if s not in scenes]:
+                stems = list(_stems(left_root / scene, (".png",)))
+                stems += _orphan_rights(stems, _stems(right_root / scene, (".png",)),
+                                        right_root / scene)
+                listed += [(scene, stem) for stem in stems]
+        for scene, stem in listed:
+            fname = f"{stem}.png"
+            yield SampleRef(
+                sample_id=f"{self.name}/{self.render_pass}/{scene}/{stem}",
+                dataset=self.name,
+                split=self.split_name,
+                left=str(left_root / scene / fname),
+                right=str(right_root / scene / fname),
+                disp_left=str(disp_root / scene / fname) if disp_root.is_dir() else None,
+                disp_kind="sintel",
+                masks=tuple((m, str(root / scene / fname)) for m, root in mask_roots),
+            )
 
     def masks(self, ref: SampleRef) -> dict[str, np.ndarray]:
         """``{"occlusions": bool (H, W), "outofframe": bool (H, W)}`` for ``ref``."""

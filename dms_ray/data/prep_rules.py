@@ -5,7 +5,10 @@
   evaluates on, found through the devkits' mapping files. Applied to the listing (no image
   opened).
 - **FlyingThings3D occlusion filter** (:func:`occlusion_fraction`): the paper drops pairs with
-  more than 80 % occlusion. Applied to each decoded pair with both ground-truth disparities.
+  more than 80 % occlusion from its *training* data. Applied to each decoded training pair
+  with both ground-truth disparities; a test pair (:func:`is_test_pair`: FlyingThings3D
+  ``TEST``, a ``test`` / ``testing`` split) is always kept, whatever ``max_occlusion`` says, so
+  the evaluation set is the benchmark's whole test set.
 
 Occlusion follows the project's convention (docs/DESIGN.md, :mod:`dms_ray.data.masks`): a left
 pixel ``x`` with disparity ``d`` lands at ``x - d`` in the right view; it counts as *not
@@ -17,10 +20,13 @@ fraction is taken over the pixels with a finite left disparity.
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
+from dms_ray.data.layouts_base import SampleRef
 from dms_ray.data.masks import occlusion_mask, out_of_frame_mask
 from dms_ray.data.shards import StereoSample
 
@@ -43,6 +49,18 @@ def occlusion_fraction(disp_left: np.ndarray, disp_right: np.ndarray,
         raise RuleError("no finite left disparity: the occlusion fraction is undefined")
     hidden = occlusion_mask(disp_left, disp_right, threshold_px) | out_of_frame_mask(disp_left)
     return float((hidden & valid).sum()) / n
+
+
+_TEST_WORDS = frozenset({"test", "testing"})
+
+
+def is_test_pair(sample: StereoSample | SampleRef) -> bool:
+    """Whether a pair belongs to a test set: its ``split`` (a layout subset such as ``TEST`` /
+    ``testing``, or a split file's stem such as ``sceneflow_test``, ``MPI_Test``) or a folder
+    of its ``sample_id`` (``flyingthings3d/TEST/...``) is a test word."""
+    words = set(re.split(r"[^a-z0-9]+", str(sample.split).lower()))
+    folders = {p.lower() for p in str(sample.sample_id).split("/")[1:-1]}
+    return bool((words | folders) & _TEST_WORDS)
 
 
 def effective_max_occlusion(dataset: str, max_occlusion: float | None) -> float | None:
@@ -79,6 +97,9 @@ class OcclusionFilter:
             raise RuleError(f"{sample.sample_id}: {exc}") from exc
 
     def drops(self, sample: StereoSample) -> tuple[bool, float]:
-        """(drop?, the fraction)."""
+        """(drop?, the fraction); a test pair (:func:`is_test_pair`) is never dropped (its
+        fraction is not computed: NaN)."""
+        if is_test_pair(sample):
+            return False, math.nan
         f = self.fraction(sample)
         return f > self.max_fraction, f

@@ -80,13 +80,31 @@ def val_table(cfg: DepthConfig, stereo: pa.Table | None = None) -> pa.Table:
     if cfg.data.val_path:
         stereo = read_stereo(cfg, cfg.data.val_path)
     stereo = read_stereo(cfg) if stereo is None else stereo
-    val = _split(stereo, cfg.data.val_split)
-    if cfg.data.val_path and val.num_rows == 0:
-        found = sorted(set(stereo.column("split").to_pylist()) - {None})
-        raise DepthDataError(f"{cfg.data.val_path}: no rows in split {cfg.data.val_split!r} "
-                             f"(data.val_split; the shards hold {', '.join(found) or 'none'})")
+    val = select_split(stereo, cfg.data.val_split, "data.val_split",
+                       cfg.data.val_path or cfg.data.path)
     val = val.select([c for c in STEREO_COLUMNS if c in val.column_names])
     return val.slice(0, cfg.data.max_val) if cfg.data.max_val else val
+
+
+def in_order_of(table: pa.Table, reference: pa.Table) -> pa.Table:
+    """``table``'s rows in ``reference``'s ``sample_id`` order. A hash join (Arrow's
+    ``Table.join``) may return rows in any order, differently run to run on tables of many
+    batches: without this, a row trained with generated views would see other batches than
+    the r-only row of the same seed (the paired design of ``dms_ray.reproduce``)."""
+    ref = reference.column("sample_id").combine_chunks()
+    pos = pc.index_in(table.column("sample_id"), value_set=ref)
+    return table.take(pc.sort_indices(pos))
+
+
+def select_split(table: pa.Table, split: str, key: str, where: str | Path) -> pa.Table:
+    """The rows of ``split``; none is an error naming the split, the config key that chose
+    it and the splits the data has."""
+    rows = _split(table, split)
+    if rows.num_rows == 0:
+        found = sorted(set(table.column("split").to_pylist()) - {None})
+        raise DepthDataError(f"{where}: no rows in split {split!r} ({key}; the shards hold "
+                             f"{', '.join(map(repr, found)) or 'no split'})")
+    return rows
 
 
 def load_tables(cfg: DepthConfig) -> tuple[pa.Table, pa.Table, dict[str, float]]:
@@ -99,10 +117,8 @@ def load_tables(cfg: DepthConfig) -> tuple[pa.Table, pa.Table, dict[str, float]]
     specs = cfg.view_specs
     generated = [s for s in specs if s.is_generated]
     stereo = read_stereo(cfg)
-    train = _split(stereo, cfg.data.train_split)
+    train = select_split(stereo, cfg.data.train_split, "data.train_split", path)
     val = val_table(cfg, stereo)
-    if train.num_rows == 0:
-        raise DepthDataError(f"{path}: no rows in split {cfg.data.train_split!r}")
     if generated:
         if cfg.data.views == ORACLE:
             check_oracle_columns(train, generated, where=str(path))
@@ -114,7 +130,8 @@ def load_tables(cfg: DepthConfig) -> tuple[pa.Table, pa.Table, dict[str, float]]
             if not views_dir.exists():
                 raise MissingViewError(f"{views_dir}: generated-view folder not found "
                                        f"(views {', '.join(s.name for s in generated)} needed)")
-            train = join_views(train, wide_views(views_dir, generated), where=str(views_dir))
+            joined = join_views(train, wide_views(views_dir, generated), where=str(views_dir))
+            train = in_order_of(joined, train)
     cols = view_columns(specs)
     keep = [c for c in ("sample_id", "left", "right", "height", "width") if c in train.column_names]
     keep += [c for c in cols if c != "right"]
@@ -239,8 +256,8 @@ def table_batches(table: pa.Table, batch_size: int, seed: int, start_epoch: int 
 
 __all__ = [
     "DepthDataError", "Example", "Rows", "TrainingInputError", "decode_example", "decode_val",
-    "endless_batches", "fill_rows", "load_tables", "read_stereo", "table_batches", "val_examples",
-    "val_table", "view_columns",
+    "endless_batches", "fill_rows", "in_order_of", "load_tables", "read_stereo", "select_split",
+    "table_batches", "val_examples", "val_table", "view_columns",
 ]
 
 

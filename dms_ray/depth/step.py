@@ -25,7 +25,7 @@ from dms_ray.depth.backbones import (
 from dms_ray.depth.batch import Batch
 from dms_ray.depth.config import LossConfig
 from dms_ray.depth.data import TrainingInputError
-from dms_ray.depth.losses import min_reprojection_loss, multiscale_loss, upsample_disparity
+from dms_ray.depth.losses import multiscale_loss, upsample_disparity
 from dms_ray.torch_utils import unwrap
 
 # --------------------------------------------------------------------------------------------
@@ -119,22 +119,20 @@ def depth_loss(model_out: Mapping[str, Any], batch: Batch, cfg: LossConfig
 
 def _pasmnet_loss(model_out: Mapping[str, Any], left: torch.Tensor, views: dict[float, torch.Tensor],
                   cfg: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """PASMnet's published losses (Wang et al., TPAMI 2020) with the real right view; the DMS
-    minimum over every view is added when the batch has views beyond ``r``."""
+    """PASMnet's published objective (Wang et al., TPAMI 2020): photometric ``L_P`` with the
+    valid mask + 0.1 smoothness + the attention photometric, cycle and smoothness terms. With
+    views beyond ``r``, the DMS per-pixel minimum over every view (``r`` on its valid-mask
+    pixels, in ``L_P``'s error form) *replaces* ``L_P``; it is not added to it, so ``r`` counts
+    once (:func:`~dms_ray.depth.backbones.pasmnet_losses.pasmnet_loss`). ``loss.automask`` and
+    ``loss.alpha`` do not apply (PASMnet's own weights: 0.15 L1 + 0.85 (1 - SSIM) / 2)."""
     from dms_ray.depth.backbones.pasmnet_losses import pasmnet_loss
 
     if 1.0 not in views:
         raise TrainingInputError("loss.kind=pasmnet needs the real right view r in data.use")
     if "pam" not in model_out:
         raise TrainingInputError("loss.kind=pasmnet needs the pasmnet backbone (its attention maps)")
-    total, logs = pasmnet_loss(model_out, left, views[1.0].float())
-    if len(views) > 1:
-        pe, _ = min_reprojection_loss(left, views, model_out["disp"].float(), automask=cfg.automask,
-                                      alpha=cfg.alpha)
-        total = total + pe
-        logs["dms_min"] = float(pe.detach())
-    logs["loss"] = float(total.detach())
-    return total, logs
+    return pasmnet_loss(model_out, left, views[1.0].float(),
+                        views={s: v.float() for s, v in views.items()})
 
 
 @dataclass

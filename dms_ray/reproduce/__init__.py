@@ -13,8 +13,10 @@ which the bundled tiny generator never trained on) and, for section 5, the real 
    loss, per backbone, once with oracle views (the rendered columns) and once with views the
    generator made for the training scenes (DMSGenerator called directly, written as
    generated-view shards and read back by stage 2 as any generated-view folder); every row
-   trained with several seeds (mean ± std, Welch's interval for each claim,
-   :mod:`~dms_ray.reproduce.stats`) and the r-only runs' training curves;
+   trained with several seeds (mean ± std; each claim paired per seed, the rows of a seed
+   sharing initial weights and batch order: paired t interval and its minimum detectable
+   effect, :mod:`~dms_ray.reproduce.stats`, :mod:`~dms_ray.reproduce.verdicts`) and the
+   r-only runs' training curves;
 3. the rescale-X ablation (supplementary): r + views at s = 1/X, X ∈ {0.5, 1, 1.5, 2, 3}
    (X ≤ 1: the outer pair, e.g. ll*, rr* at −2 and 3);
 4. SGM vs SGM + DMS (Table 6 idea): 2 views vs the extra views {ll, rr, c}, oracle and
@@ -113,8 +115,12 @@ from dms_ray.reproduce.stats import (
     Summary,
     difference,
     lower_verdict,
+    paired_difference,
     summarize,
+    t_quantile,
+    verdict,
 )
+from dms_ray.reproduce.verdicts import readme_summary
 from dms_ray.reproduce.views_section import (
     view_quality,
     warp_baselines,
@@ -128,8 +134,9 @@ __all__ = [
     "disparity_sheet", "evaluate_network", "generate_chunk", "generation_tasks", "hardware",
     "held_out_scenes", "hole_mask", "hole_sheet", "job_for", "lower_verdict", "main",
     "make_config", "make_executor", "merge_chunks", "middlebury_claim", "middlebury_section",
-    "plot_curves", "plot_rows", "plot_view_psnr", "prepare_work", "region_quality",
-    "render_page", "run_reproduce", "save_png", "sgm_section", "source_visibility", "summarize",
-    "train_and_evaluate", "training_jobs", "view_quality", "views_claims", "warp_baselines",
+    "paired_difference", "plot_curves", "plot_rows", "plot_view_psnr", "prepare_work",
+    "readme_summary", "region_quality", "render_page", "run_reproduce", "save_png",
+    "sgm_section", "source_visibility", "summarize", "t_quantile", "train_and_evaluate",
+    "training_jobs", "verdict", "view_quality", "views_claims", "warp_baselines",
     "write_view_shards",
 ]

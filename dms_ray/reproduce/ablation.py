@@ -81,9 +81,19 @@ def baseline_curves(results: dict[str, dict[str, Any]], steps: int = 0
     return out
 
 
+# backbones trained with their own published objective (loss.kind), the DMS minimum replacing
+# its photometric term (dms_ray.depth.step._pasmnet_loss)
+OWN_LOSS = {"pasmnet": "pasmnet"}
+
+
 def depth_overrides(cfg: ReproduceConfig, job: TrainJob, work: Path) -> list[str]:
+    """The stage-2 settings of one run. Every run of ``job.seed`` gets ``train.seed =
+    job.seed`` and nothing else seeded differs between a backbone's rows, so the rows of one
+    seed share their initial weights and batch order (the paired design of
+    :mod:`~dms_ray.reproduce.stats`); PASMnet rows train with ``loss.kind=pasmnet``."""
     views_src = "oracle" if job.source != "generated" else str(work / "views")
-    return [f"data.path={work / 'shards'}", f"data.views={views_src}",
+    own = [f"loss.kind={OWN_LOSS[job.backbone]}"] if job.backbone in OWN_LOSS else []
+    return [*own, f"data.path={work / 'shards'}", f"data.views={views_src}",
             f"data.use=[{','.join(job.views)}]", f"model.backbone={job.backbone}",
             f"output={work / 'train' / job.key}", f"train.max_steps={steps_of(cfg, job)}",
             f"train.batch_size={cfg.batch_size}", f"train.lr={cfg.lr}",

@@ -63,8 +63,10 @@ class ReproduceConfig:
     backbones: stage-2 networks for the view ablation; rescale_backbone: the one for section 3
         (default: the first).
     train_steps, batch_size, lr: stage-2 training (other settings from ``depth_config``).
-    train_seeds: every stage-2 row is trained once per seed; tables give mean ± std and n, and
-        a trend "holds" only when Welch's 95 % interval of the difference excludes 0.
+    train_seeds: every stage-2 row is trained once per seed (default 5); within a backbone
+        the runs of one seed share their initial weights and batch order, so rows are compared
+        seed by seed: a trend "holds" only when the paired t 95 % interval of the per-seed
+        differences lies below 0 (:mod:`~dms_ray.reproduce.stats`).
     curve_points: held-out evaluations during each r-only run (its training curve, to show
         whether ``train_steps`` let the baseline converge); 0 = none.
     convergence_factor: the r-only rows are trained again for this many times ``train_steps``
@@ -91,7 +93,7 @@ class ReproduceConfig:
     train_steps: int = 250
     batch_size: int = 4
     lr: float = 1e-3
-    train_seeds: tuple[int, ...] = (0, 1, 2)
+    train_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     curve_points: int = 5
     convergence_factor: int = 2
     sgm_max_disp: int = 16
@@ -131,9 +133,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"mode": "quick", "num_eval": 4, "num_train_scenes": 12, "gen_steps": 4,
               "backbones": ["stereonet"], "train_steps": 15, "train_seeds": [0],
               "curve_points": 3, "middlebury_repeats": 1},
-    # 85.0 min on an idle 2-core machine (RESULTS.md records the time each run took): 96
-    # stage-2 runs at 0.2-0.5 s per step on one thread each, 9 of them the convergence check's
-    # r-only runs at twice the steps. gwcnet is the third backbone because it costs 0.3-0.4 s
+    # 85.0 min on an idle 2-core machine with 3 seeds (RESULTS.md records the time each run
+    # took): 96 stage-2 runs at 0.2-0.5 s per step on one thread each, 9 of them the
+    # convergence check's r-only runs at twice the steps. 5 seeds (the default, for the paired
+    # tests' power): 160 runs, about 2.4 h; pasmnet with its own objective (loss.kind=pasmnet)
+    # costs more per step than the DMS minimum alone. gwcnet is the third backbone because it costs 0.3-0.4 s
     # per step against raft_stereo's 0.67 at these widths. 500 steps for every row would double
     # the stage-2 time (about 2.7 h here).
     "full": {"mode": "full"},

@@ -299,6 +299,10 @@ def _write_numbers(json_path: Path, cfg_dict: dict[str, Any], command: str, rec:
                "depth_summary": {row: {m: vars(v) for m, v in ms.items()}
                                  for row, ms in summ.items()},
                "sgm": sec.sgm, "middlebury": sec.middlebury, "failures": rec.failures,
+               # what the page needs beyond the numbers (page.page_from_numbers)
+               "run": {"started": rec.started, "git": rec.git, "reused": rec.reused},
+               "middlebury_info": {k: sec.middlebury_info[k] for k in ("size", "gt_percent")
+                                   if k in sec.middlebury_info},
                "paper": {"table2": paper.TABLE2, "carla": paper.CARLA, "table5": paper.TABLE5,
                          "rescale": paper.RESCALE, "table6_d1": paper.TABLE6_D1}}
     atomic_write_bytes(json_path, json.dumps(numbers, indent=2, default=float).encode())

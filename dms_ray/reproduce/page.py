@@ -15,7 +15,7 @@ import numpy as np
 
 from dms_ray.reproduce import tables as T
 from dms_ray.reproduce.config import ABLATION_ROWS, RESCALE_ROWS, SECTIONS, ReproduceConfig
-from dms_ray.reproduce.stats import Summary
+from dms_ray.reproduce.verdicts import RowRuns, all_comparisons, row_runs, summary_lines
 
 
 def hardware() -> dict[str, str]:
@@ -123,21 +123,32 @@ def _header(rec: RunRecord) -> list[str]:
     return out
 
 
-def _claims(cfg: ReproduceConfig, sec: Sections,
-            summ: dict[str, dict[str, Summary]]) -> list[str]:
-    """The claims, each computed from the tables below."""
+STATS_NOTE = (
+    "Within a backbone every row of a seed starts from that seed's initial weights and sees "
+    "that seed's batch order, so each stage-2 comparison is paired: the change is taken seed by "
+    "seed and judged by the paired t 95 % interval (exact Student-t quantiles, "
+    "`dms_ray.reproduce.stats`). A trend **holds** when the interval lies below 0, is "
+    "**reversed** when it lies above 0, and is **within noise** otherwise, with its minimum "
+    "detectable effect: MDE = (t(0.975, n−1) + t(0.8, n−1)) · sd(differences) / √n, the change a "
+    "paired test of these n seeds finds with 80 % power at two-sided α = 0.05, given as a "
+    "percentage of the r-only mean; a smaller true change can hide in the noise. n < 2 when a "
+    "row has one run (no spread to judge against).")
+
+
+def _claims(cfg: ReproduceConfig, sec: Sections, runs: RowRuns) -> list[str]:
+    """The summary (holds / within noise / reversed) and the claims, computed from the tables
+    below."""
     out = [SECTIONS["verdicts"], ""]
-    out.append("Computed from the tables below. A stage-2 trend **holds** only when Welch's 95 % "
-               "interval of the difference of the seed means excludes 0; **noise** (within "
-               "noise) when it does not; **reversed** when the error rises beyond the noise; "
-               "n < 2 when a row has one run (no spread to judge against).")
-    out.append("")
+    out += [STATS_NOTE, ""]
+    out += ["### Summary of the stage-2 verdicts (EPE All / Occ / Oof against r only)", ""]
+    out += summary_lines(all_comparisons(runs, cfg.backbones, cfg.x_backbone, cfg.long_steps))
+    out += ["### Every claim", ""]
     claims = (views_claims(sec.views) + T.holes_claims(sec.holes)
-              + T.trend_claims(summ, cfg.backbones, ABLATION_ROWS, "views are added")
-              + T.trend_claims(summ, [cfg.x_backbone], RESCALE_ROWS,
+              + T.trend_claims(runs, cfg.backbones, ABLATION_ROWS, "views are added")
+              + T.trend_claims(runs, [cfg.x_backbone], RESCALE_ROWS,
                                "views at s = 1/X are added")
               + T.convergence_claims(sec.results, cfg.backbones, cfg.train_steps,
-                                     cfg.long_steps, summ)
+                                     cfg.long_steps, runs)
               + T.sgm_claims(sec.sgm) + [middlebury_claim(sec.middlebury)])
     out += [f"- {c}" for c in claims] + [""]
     return out
@@ -168,23 +179,23 @@ def _views_and_holes(sec: Sections, plots: dict[str, str]) -> list[str]:
     return out
 
 
-def _ablation(cfg: ReproduceConfig, summ: dict[str, dict[str, Summary]],
-              plots: dict[str, str]) -> list[str]:
+def _ablation(cfg: ReproduceConfig, runs: RowRuns, plots: dict[str, str]) -> list[str]:
     """Section 2: stage 2 with views added, and whether the r-only baseline converged."""
     out = [SECTIONS["ablation"], ""]
-    out.append("Relative change of each row against the r-only row, with the seed verdict, "
-               "beside the paper's Table 5 (PASMnet):")
+    out.append("Relative change of each row against the r-only row, with the paired seed "
+               "verdict (noise: within noise, with its MDE), beside the paper's Table 5 "
+               "(PASMnet):")
     out.append("")
-    out.append(T.trend_table(summ, cfg.backbones, ABLATION_ROWS, T.table5_columns()))
+    out.append(T.trend_table(runs, cfg.backbones, ABLATION_ROWS, T.table5_columns()))
     for src, title in (("oracle", "Oracle views (rendered)"),
                        ("generated", f"DMS-generated views (`{cfg.model}`)")):
         out += [f"### {title}", ""]
         for bb in cfg.backbones:
             out += [f"**{bb}** (mean ± std over seeds)", "",
-                    T.runs_table(summ, bb, src, ABLATION_ROWS)]
+                    T.runs_table(runs, bb, src, ABLATION_ROWS)]
     out.append("Stage 2 with every view against r only, beside the paper's Table 6:")
     out.append("")
-    out.append(T.table6_rows(summ, cfg.backbones, ABLATION_ROWS))
+    out.append(T.table6_rows(runs, cfg.backbones, ABLATION_ROWS))
     out.append(f"Evaluated on the {cfg.num_eval} held-out scenes, full frames, exact masks: Occ "
                "= left pixels hidden in the right view, Oof = x − d < 0; EPE in px, >3px in %. "
                "The r-only row is one set of runs shared by both view sources. Generated views: "
@@ -195,28 +206,32 @@ def _ablation(cfg: ReproduceConfig, summ: dict[str, dict[str, Summary]],
     if cfg.long_steps:
         out.append(f"The r-only rows trained again for {cfg.long_steps} steps (same seeds, the "
                    "same cosine schedule stretched to the longer run) against the "
-                   f"{cfg.train_steps}-step rows every table uses, held-out EPE All: still "
-                   "improving when the longer runs are lower beyond Welch's 95 % interval, no "
-                   "gain beyond the noise when they are not (a mean several percent lower may "
-                   "still hide in the noise of a few seeds: read the change beside it).")
-        out += ["", T.convergence_table(summ, cfg.backbones, cfg.train_steps, cfg.long_steps)]
+                   f"{cfg.train_steps}-step rows every table uses, held-out EPE All, paired "
+                   "per seed: still improving when the longer runs are lower beyond the paired "
+                   "95 % interval; converged (within noise) only when they are not and the "
+                   "longer runs had at least twice the steps, with the MDE: a gain smaller than "
+                   "it may still hide in the noise of these seeds.")
+        out += ["", T.convergence_table(runs, cfg.backbones, cfg.train_steps, cfg.long_steps)]
+    else:
+        out.append("No longer r-only runs (convergence_factor < 2): convergence is not tested, "
+                   "only the shape of the validation curves is shown.")
+        out.append("")
     out += [f"![r-only training curves]({plots['curves']})", "",
             "Validation EPE (the training shards' val rows) along each r-only run; dashed: the "
             "longer runs.", ""]
     return out
 
 
-def _rescale(cfg: ReproduceConfig, summ: dict[str, dict[str, Summary]],
-             plots: dict[str, str]) -> list[str]:
+def _rescale(cfg: ReproduceConfig, runs: RowRuns, plots: dict[str, str]) -> list[str]:
     """Section 3: stage 2 with views at s = 1/X added."""
     out = [SECTIONS["rescale"], ""]
-    out.append(T.trend_table(summ, [cfg.x_backbone], RESCALE_ROWS, T.rescale_columns()))
+    out.append(T.trend_table(runs, [cfg.x_backbone], RESCALE_ROWS, T.rescale_columns()))
     out.append("The paper's column is its KITTI 2015 val table (PASMnet; its >3px columns are "
                "D1 there).")
     out.append("")
     for src in ("oracle", "generated"):
         out += [f"**{cfg.x_backbone} · {src}** (mean ± std over seeds)", "",
-                T.runs_table(summ, cfg.x_backbone, src, RESCALE_ROWS)]
+                T.runs_table(runs, cfg.x_backbone, src, RESCALE_ROWS)]
     out += [f"![rescale X]({plots['rescale']})", ""]
     return out
 
@@ -269,15 +284,40 @@ def _notes(cfg: ReproduceConfig) -> list[str]:
     return out
 
 
+# the figures' names under OUTPUT/results/ (driver._plots), as the page links them
+PLOT_FILES = {"views": "view_psnr.png", "sheet": "contact_sheet.png", "holes": "holes.png",
+              "ablation": "ablation.png", "curves": "curves.png", "rescale": "rescale_x.png",
+              "sgm": "sgm.png", "middlebury": "middlebury.png"}
+
+
+def page_from_numbers(numbers: dict[str, Any], plots_dir: str = "results") -> str:
+    """RESULTS.md again from a run's ``results.json`` (``numbers``), e.g. after a change to the
+    page or to the statistics; no run repeated. Items older files lack (the start time, the
+    git revision, the Middlebury pair's size) read ``unknown``."""
+    from dms_ray.config import from_dict
+
+    cfg = from_dict(ReproduceConfig, numbers["config"])
+    run = numbers.get("run", {})
+    rec = RunRecord(numbers.get("command", "python jobs/reproduce.py"), cfg,
+                    run.get("started", "unknown (regenerated from results.json)"),
+                    seconds=dict(numbers.get("seconds", {})),
+                    hardware=dict(numbers.get("hardware", {})), git=run.get("git", ""),
+                    failures=list(numbers.get("failures", [])), reused=int(run.get("reused", 0)))
+    info = {"size": "size unknown", "gt_percent": math.nan, **numbers.get("middlebury_info", {})}
+    sec = Sections(numbers["views"], numbers["holes"], numbers["depth"], numbers["sgm"],
+                   numbers["middlebury"], info)
+    return render_page(rec, sec, {k: f"{plots_dir}/{v}" for k, v in PLOT_FILES.items()})
+
+
 def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
     """RESULTS.md from the run's numbers."""
     cfg = rec.cfg
-    summ = T.row_summaries(sec.results)
+    runs = row_runs(sec.results)
     out = _header(rec)
-    out += _claims(cfg, sec, summ)
+    out += _claims(cfg, sec, runs)
     out += _views_and_holes(sec, plots)
-    out += _ablation(cfg, summ, plots)
-    out += _rescale(cfg, summ, plots)
+    out += _ablation(cfg, runs, plots)
+    out += _rescale(cfg, runs, plots)
     out += _sgm_and_middlebury(cfg, sec, plots)
     out += _notes(cfg)
     return "\n".join(out) + "\n"

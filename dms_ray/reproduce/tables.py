@@ -10,11 +10,9 @@ from typing import Any
 from dms_ray.reproduce import paper
 from dms_ray.reproduce.ablation import baseline_curves, job_for
 from dms_ray.reproduce.config import METRICS, SGM_RULES
-from dms_ray.reproduce.stats import Summary, difference, lower_verdict, summarize
+from dms_ray.reproduce.stats import NOISE, Difference, Summary, mde_text, verdict_kind
+from dms_ray.reproduce.verdicts import EPE, HEADERS, RowRuns, cell_verdict, row_runs
 
-HEADERS = {"epe_all": "EPE All", "epe_occ": "EPE Occ", "epe_oof": "EPE Oof",
-           "px3_all": ">3px All", "px3_occ": ">3px Occ", "px3_oof": ">3px Oof"}
-EPE = ("epe_all", "epe_occ", "epe_oof")
 Rows = Sequence[tuple[str, tuple[str, ...]]]
 
 
@@ -29,84 +27,70 @@ def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# seeds
+# seeds: paired comparisons (dms_ray.reproduce.verdicts)
 # --------------------------------------------------------------------------------------------
 
 
 def row_summaries(results: dict[str, dict[str, Any]]) -> dict[str, dict[str, Summary]]:
     """TrainJob.row -> metric -> Summary over the row's seeds (failed runs left out)."""
-    by_row: dict[str, list[dict[str, float]]] = {}
-    for r in results.values():
-        if "metrics" in r:
-            by_row.setdefault(r["row"], []).append(r["metrics"])
-    return {row: {m: summarize([x.get(m, math.nan) for x in ms]) for m in METRICS}
-            for row, ms in by_row.items()}
+    return row_runs(results).summ
 
 
-def _summary(summ: dict[str, dict[str, Summary]], backbone: str, source: str,
-             views: tuple[str, ...], metric: str) -> Summary:
-    row = summ.get(job_for(backbone, source, views).row, {})
-    return row.get(metric, Summary(math.nan, math.nan, 0))
+def _row(backbone: str, source: str, views: tuple[str, ...], steps: int = 0) -> str:
+    return job_for(backbone, source, views, steps=steps).row
 
 
-def runs_table(summ: dict[str, dict[str, Summary]], backbone: str, source: str,
-               rows: Rows) -> str:
+def runs_table(runs: RowRuns, backbone: str, source: str, rows: Rows) -> str:
     """One backbone and view source: mean ± std over seeds, n, per metric."""
     body = []
     for label, views in rows:
-        cells = [_summary(summ, backbone, source, views, m) for m in METRICS]
+        cells = [runs.summary(_row(backbone, source, views), m) for m in METRICS]
         body.append([label, str(max(c.n for c in cells)),
                      *[c.text(3 if m.startswith("epe") else 2) for c, m in zip(cells, METRICS)]])
     return table(["views", "n", *[HEADERS[m] for m in METRICS]], body)
 
 
-def trend_word(base: Summary, row: Summary, short: bool = False) -> str:
-    """The page's word for ``lower_verdict``: holds / reversed / (within) noise / n < 2."""
-    verdict = lower_verdict(base, row)
-    words = {"lower": "holds", "higher": "reversed", "within noise": "noise" if short else verdict}
-    return words.get(verdict, verdict)
+def change_cell(d: Difference) -> str:
+    """'−12.3 % (holds)' / '+1.0 % (noise (MDE 8.1 %))' with the paired verdict."""
+    return f"{paper.pct(d.relative)} ({cell_verdict(d, short=True)})"
 
 
-def change_cell(base: Summary, row: Summary) -> str:
-    """'−12.3 % (holds)' with the verdict of Welch's interval."""
-    return f"{paper.pct(difference(base, row).relative)} ({trend_word(base, row, short=True)})"
-
-
-def trend_table(summ: dict[str, dict[str, Summary]], backbones: Sequence[str], rows: Rows,
+def trend_table(runs: RowRuns, backbones: Sequence[str], rows: Rows,
                 paper_columns: dict[str, Any]) -> str:
     """Relative change of each added-views row against the r-only row, ours per backbone and
-    view source (with the seed verdict), the paper's per dataset, in one table."""
+    view source (with the paired seed verdict), the paper's per dataset, in one table."""
     cols = [(bb, src) for bb in backbones for src in ("oracle", "generated")]
     header = ["row", "metric", *[f"ours {bb} · {src}" for bb, src in cols], *paper_columns]
     body = []
     base_views = rows[0][1]
     for label, views in rows[1:]:
         for m in EPE:
-            cells = [change_cell(_summary(summ, bb, src, base_views, m),
-                                 _summary(summ, bb, src, views, m)) for bb, src in cols]
+            cells = [change_cell(runs.compare(_row(bb, src, base_views), _row(bb, src, views), m))
+                     for bb, src in cols]
             theirs = [paper.pct(fn(label, m)) for fn in paper_columns.values()]
             body.append([label, HEADERS[m], *cells, *theirs])
     return table(header, body)
 
 
-def trend_claims(summ: dict[str, dict[str, Summary]], backbones: Sequence[str], rows: Rows,
-                 what: str) -> list[str]:
+def trend_claims(runs: RowRuns, backbones: Sequence[str], rows: Rows, what: str) -> list[str]:
     """Per view source, backbone and EPE subset: which added-views rows lower the error beyond
-    the seeds' spread ("holds"), which are within noise, which raise it."""
+    the seeds' noise ("holds"), which are within noise (with the MDE), which raise it."""
     lines = []
     base_views = rows[0][1]
     for src in ("oracle", "generated"):
         for bb in backbones:
             for m in EPE:
-                base = _summary(summ, bb, src, base_views, m)
+                base_row = _row(bb, src, base_views)
                 groups: dict[str, list[str]] = {}
                 for label, views in rows[1:]:
-                    row = _summary(summ, bb, src, views, m)
-                    groups.setdefault(trend_word(base, row), []).append(
-                        f"{label.split(' (')[0]} {paper.pct(difference(base, row).relative)}")
+                    d = runs.compare(base_row, _row(bb, src, views), m)
+                    kind = verdict_kind(d)
+                    extra = f" ({mde_text(d)})" if kind == NOISE else ""
+                    groups.setdefault(kind, []).append(
+                        f"{label.split(' (')[0]} {paper.pct(d.relative)}{extra}")
                 parts = "; ".join(f"{k} for {', '.join(v)}" for k, v in groups.items())
                 lines.append(f"{src} views, {bb}: {HEADERS[m]} falls when {what}: {parts} "
-                             f"(r-only runs: n = {base.n})")
+                             f"(paired over n = {runs.summary(base_row, m).n} seeds)")
     return lines
 
 
@@ -124,18 +108,19 @@ def rescale_columns() -> dict[str, Any]:
         RESCALE_PAPER_ROW.get(label, label), m)}
 
 
-def table6_rows(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
-                rows: Rows) -> str:
+def table6_rows(runs: RowRuns, backbones: Sequence[str], rows: Rows) -> str:
     """Stage 2 with every DMS view (the last ablation row) against r only: >3px All here, the
     paper's D1-all on the KITTI 2015 test set (Table 6)."""
     base_views, full_views = rows[0][1], rows[-1][1]
     body = []
     for bb in backbones:
-        base = _summary(summ, bb, "oracle", base_views, "px3_all")
+        base_row = _row(bb, "oracle", base_views)
+        base = runs.summary(base_row, "px3_all")
         cells = []
         for src in ("oracle", "generated"):
-            row = _summary(summ, bb, src, full_views, "px3_all")
-            cells.append(f"{base.text(2)} → {row.text(2)}: {change_cell(base, row)}")
+            row = runs.summary(_row(bb, src, full_views), "px3_all")
+            d = runs.compare(base_row, _row(bb, src, full_views), "px3_all")
+            cells.append(f"{base.text(2)} → {row.text(2)}: {change_cell(d)}")
         theirs = paper.TABLE6_D1.get(bb)
         body.append([bb, *cells, (f"{theirs[0]:.2f} → {theirs[1]:.2f}: "
                                   f"{paper.pct(paper.relative(*theirs))}") if theirs else "–"])
@@ -244,9 +229,10 @@ def sgm_claims(m: dict[str, dict[str, float]]) -> list[str]:
 # --------------------------------------------------------------------------------------------
 
 
-def converged(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | None:
+def curve_flattened(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | None:
     """The mean validation EPE of the last two evaluations is within ``tol`` (relative) of the
-    two before; None with fewer than four evaluations."""
+    two before; None with fewer than four evaluations. A description of the curve, not a
+    convergence test (that needs the longer runs: :func:`convergence_rows`)."""
     epe = [c["epe_all"] for c in curve if math.isfinite(c["epe_all"])]
     if len(epe) < 4:
         return None
@@ -254,37 +240,47 @@ def converged(curve: Sequence[dict[str, float]], tol: float = 0.05) -> bool | No
     return before - last <= tol * before
 
 
-# "within noise" is not called converged: at n = 3 a mean 10-15 % lower can be within it
-_CONVERGENCE_WORDS = {"lower": "still improving", "higher": "converged (longer is worse)",
-                      "within noise": "no gain beyond the noise"}
+def convergence_word(d: Difference, factor: float) -> str:
+    """The verdict on training ``factor`` times longer (same seeds, paired): **still
+    improving** (lower beyond the noise), **converged (within noise, MDE x)** only when a
+    paired test at (at least) twice the steps shows no gain beyond the noise, **longer is
+    worse** (higher beyond it)."""
+    kind = verdict_kind(d)
+    if kind == "holds":
+        return "still improving"
+    if kind == "reversed":
+        return "longer is worse (no gain)"
+    if kind == NOISE:
+        if factor >= 2:
+            return f"converged (within noise, {mde_text(d)})"
+        return f"no gain beyond the noise at {factor:g}× the steps ({mde_text(d)})"
+    return kind
 
 
-def convergence_rows(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
-                     steps: int, long_steps: int) -> list[tuple[str, Summary, Summary, str]]:
+def convergence_rows(runs: RowRuns, backbones: Sequence[str], steps: int, long_steps: int
+                     ) -> list[tuple[str, Summary, Summary, Difference, str]]:
     """Per backbone: the r-only row's held-out EPE All at ``steps`` and at ``long_steps`` (the
-    same seeds trained longer) and the verdict: **still improving** when the longer runs are
-    lower beyond the seed noise (Welch's 95 % interval), **no gain beyond the noise** when they
-    are not, **converged (longer is worse)** when they are higher beyond it."""
+    same seeds trained longer), their paired difference and :func:`convergence_word`."""
     out = []
     for bb in backbones:
-        short = _summary(summ, bb, "oracle", ("r",), "epe_all")
-        row = summ.get(job_for(bb, "oracle", ("r",), steps=long_steps).row, {})
-        long = row.get("epe_all", Summary(math.nan, math.nan, 0))
-        verdict = lower_verdict(short, long)
-        out.append((bb, short, long, _CONVERGENCE_WORDS.get(verdict, verdict)))
+        short_row, long_row = _row(bb, "oracle", ("r",)), _row(bb, "oracle", ("r",), long_steps)
+        d = runs.compare(short_row, long_row, "epe_all")
+        word = convergence_word(d, long_steps / steps if steps else 0.0)
+        out.append((bb, runs.summary(short_row, "epe_all"), runs.summary(long_row, "epe_all"),
+                    d, word))
     return out
 
 
-def convergence_table(summ: dict[str, dict[str, Summary]], backbones: Sequence[str],
-                      steps: int, long_steps: int) -> str:
+def convergence_table(runs: RowRuns, backbones: Sequence[str], steps: int,
+                      long_steps: int) -> str:
     body = []
-    for bb, short, long, verdict in convergence_rows(summ, backbones, steps, long_steps):
-        d = difference(short, long)
+    for bb, short, long, d, word in convergence_rows(runs, backbones, steps, long_steps):
         interval = (f"[{_signed(d.lo)}, {_signed(d.hi)}]" if math.isfinite(d.lo) else "n < 2")
+        mde = _signed(d.mde).lstrip("+") if math.isfinite(d.mde) else "–"
         body.append([bb, f"{short.text(3)} (n {short.n})", f"{long.text(3)} (n {long.n})",
-                     _signed(d.diff), interval, f"**{verdict}**"])
+                     _signed(d.diff), interval, mde, f"**{word}**"])
     return table(["backbone", f"EPE All, {steps} steps", f"EPE All, {long_steps} steps",
-                  "change", "95 % interval", "verdict"], body)
+                  "paired change", "paired 95 % interval", "MDE (80 % power)", "verdict"], body)
 
 
 def _signed(v: float) -> str:
@@ -293,35 +289,37 @@ def _signed(v: float) -> str:
 
 def convergence_claims(results: dict[str, dict[str, Any]], backbones: Sequence[str],
                        steps: int = 0, long_steps: int = 0,
-                       summ: dict[str, dict[str, Summary]] | None = None) -> list[str]:
+                       runs: RowRuns | None = None) -> list[str]:
     """One line per backbone: with ``long_steps``, whether training the r-only row longer
-    lowers its held-out EPE beyond the noise (:func:`convergence_rows`); without, whether its
-    validation curve flattened (:func:`converged`). Each line gives the mean curve. ``summ``:
-    :func:`row_summaries` of ``results`` when the caller already has it."""
+    lowers its held-out EPE beyond the noise (paired per seed, :func:`convergence_rows`);
+    without, only the shape of its validation curve (:func:`curve_flattened`: never called
+    converged). Each line gives the mean curve. ``runs``: :func:`row_runs` of ``results`` when
+    the caller already has it."""
     lines = []
     curves = baseline_curves(results)
     long_curves = baseline_curves(results, long_steps) if long_steps else {}
-    judged = ({bb: (short, long, verdict) for bb, short, long, verdict in
-               convergence_rows(summ if summ is not None else row_summaries(results),
+    judged = ({bb: (short, long, d, word) for bb, short, long, d, word in
+               convergence_rows(runs if runs is not None else row_runs(results),
                                 backbones, steps, long_steps)}
               if long_steps else {})
     for bb in backbones:
-        runs = long_curves.get(bb) or curves.get(bb, [])
-        if not runs:
+        runs_bb = long_curves.get(bb) or curves.get(bb, [])
+        if not runs_bb:
             continue
-        path = " → ".join(num(sum(r["curve"][i]["epe_all"] for r in runs) / len(runs), 2)
-                          for i in range(min(len(r["curve"]) for r in runs)))
+        path = " → ".join(num(sum(r["curve"][i]["epe_all"] for r in runs_bb) / len(runs_bb), 2)
+                          for i in range(min(len(r["curve"]) for r in runs_bb)))
         if bb in judged and judged[bb][1].n:
-            short, long, verdict = judged[bb]
-            lines.append(f"r-only {bb} at {steps} steps: **{verdict}** from {long_steps} steps: "
-                         f"held-out EPE All {short.text(3)} against {long.text(3)}; mean "
-                         f"{paper.pct(paper.relative(short.mean, long.mean))} "
-                         f"({long.n} seed(s); mean validation EPE along the {long_steps}-step "
-                         f"runs: {path})")
+            short, long, d, word = judged[bb]
+            lines.append(f"r-only {bb} at {steps} steps: **{word}** from {long_steps} steps "
+                         f"(paired over {d.n} seed(s)): held-out EPE All {short.text(3)} "
+                         f"against {long.text(3)}; mean change {paper.pct(d.relative)} "
+                         f"(mean validation EPE along the {long_steps}-step runs: {path})")
             continue
-        flags = [converged(r["curve"]) for r in runs]
+        flags = [curve_flattened(r["curve"]) for r in runs_bb]
         word = ("yes" if all(f is True for f in flags) else "no" if all(f is False for f in flags)
                 else "partly" if any(f is True for f in flags) else "not measured")
-        lines.append(f"r-only {bb} converged (the last two validation EPEs within 5 % of the two "
-                     f"before; {len(runs)} seed(s)): {word} (mean EPE along training: {path})")
+        lines.append(f"r-only {bb}: validation curve flat at the end (the last two validation "
+                     f"EPEs within 5 % of the two before; {len(runs_bb)} seed(s)): {word}; not "
+                     "called converged without longer runs to test against (mean EPE along "
+                     f"training: {path})")
     return lines

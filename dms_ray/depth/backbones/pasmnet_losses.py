@@ -6,12 +6,21 @@ IEEE TPAMI 2020, section 3.4 (published code github.com/The-Learning-And-Vision-
 
     L = L_P + 0.1 L_S + (L_PAM_P + L_PAM_S + L_PAM_C)
 
-with the photometric loss ``L_P`` of the full-resolution disparity masked by the valid mask,
+with the photometric loss ``L_P`` of the full-resolution disparity masked by the valid mask
+(``0.15 L1 + 0.85 (1 - SSIM) / 2``, SSIM on an 11x11 Gaussian window),
 the edge-aware disparity smoothness ``L_S``, and for the attention maps of the three cascade
 stages (weights 0.2, 0.3, 0.5 from coarse to fine) the attention photometric loss
 ``L_PAM_P`` (each view rebuilt from the other by the attention), the cycle loss ``L_PAM_C``
 (``M_r2l M_l2r`` and ``M_l2r M_r2l`` close to the identity on valid pixels) and the attention
 smoothness ``L_PAM_S`` (neighbouring rows, and diagonal neighbours along the row).
+
+**With DMS views** (:func:`pasmnet_loss` given ``views``) the per-pixel minimum over the views
+*replaces* ``L_P`` (it is not added to it, which would count the right view twice):
+:func:`min_photometric_loss`, each view's per-pixel error in ``L_P``'s own form, the right view
+only on its valid-mask pixels as in ``L_P``, the generated views everywhere; with the right
+view alone it *is* ``L_P``. The other four terms are unchanged:
+
+    L = L_min + 0.1 L_S + (L_PAM_P + L_PAM_S + L_PAM_C)
 
 Images ``[B, C, H, W]`` (the published code feeds ImageNet-normalised images; [0, 1] images work
 as well), disparity ``[B, 1, H, W]`` px, convention of :mod:`dms_ray.depth.geometry` (left pixel
@@ -68,6 +77,38 @@ def photometric_loss(left: Tensor, right: Tensor, disp: Tensor, valid_mask: Tens
         valid = valid * mask
     return (0.15 * _l1(warped * valid, left * valid)
             + 0.85 * (valid * (1 - gaussian_ssim(left, warped)) / 2).mean())
+
+
+def photometric_error(left: Tensor, view: Tensor, disp: Tensor, position: float = 1.0) -> Tensor:
+    """``L_P``'s per-pixel error of ``view`` (at baseline ``position``) warped to the left:
+    ``0.15 |I - I_l| + 0.85 (1 - SSIM) / 2``, each averaged over the channels, ``[B, 1, H, W]``."""
+    warped, _ = warp_by_disparity(view, disp, position)
+    l1 = (warped - left).abs().mean(1, keepdim=True)
+    dssim = ((1 - gaussian_ssim(left, warped)) / 2).mean(1, keepdim=True)
+    return 0.15 * l1 + 0.85 * dssim
+
+
+def min_photometric_loss(left: Tensor, views: Mapping[float, Tensor], disp: Tensor,
+                         valid_mask: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
+    """The DMS per-pixel minimum in ``L_P``'s form, ``views`` ``{position: [B, C, H, W]}``
+    (``1.0`` the real right view). The right view competes only on the pixels of
+    ``valid_mask`` (PASMnet's visibility of the left pixels in the right view, as ``L_P``);
+    the other views on every pixel; a pixel no view covers costs 0; the mean is over all
+    pixels (and ``mask``), as ``L_P``'s. With ``{1.0: right}`` alone this equals
+    :func:`photometric_loss`."""
+    if not views:
+        raise ValueError("min_photometric_loss: no views")
+    errors = []
+    for s, img in sorted(views.items()):
+        err = photometric_error(left, img, disp, float(s))  # [B, 1, H, W]
+        if float(s) == 1.0 and valid_mask is not None:
+            err = torch.where(valid_mask > 0.5, err, torch.full_like(err, math.inf))
+        errors.append(err)
+    best = torch.stack(errors).amin(0)  # [B, 1, H, W]
+    best = torch.where(torch.isfinite(best), best, torch.zeros_like(best))
+    if mask is not None:
+        best = best * mask
+    return best.mean()
 
 
 def smoothness_loss(disp: Tensor, image: Tensor) -> Tensor:
@@ -133,11 +174,15 @@ def pam_smoothness_loss(att: Sequence[tuple[Tensor, Tensor]],
 
 
 def pasmnet_loss(out: Mapping, left: Tensor, right: Tensor, smoothness_weight: float = 0.1,
-                 mask: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, dict[str, float]]:
+                 mask: tuple[Tensor, Tensor] | None = None,
+                 views: Mapping[float, Tensor] | None = None) -> tuple[Tensor, dict[str, float]]:
     """The published total loss of a training-mode PASMnet output ``out`` (needs ``"pam"``).
 
     ``mask``: optional ``(left, right)`` ``[B, 1, H, W]`` pixels to use (the published code
-    passes the ground-truth range mask; ``None`` uses every pixel).
+    passes the ground-truth range mask; ``None`` uses every pixel). ``views``: the DMS views
+    ``{position: image}`` with the right view at ``1.0``; with more than the right view, the
+    photometric term is :func:`min_photometric_loss` over them instead of ``L_P`` (logged as
+    ``photometric`` and ``dms_min``); the attention terms always use the real pair.
     Returns the scalar loss and its terms as floats.
     """
     if "pam" not in out:
@@ -145,8 +190,15 @@ def pasmnet_loss(out: Mapping, left: Tensor, right: Tensor, smoothness_weight: f
                          "training mode")
     pam = out["pam"]
     disp = out["disp"]
-    loss_p = photometric_loss(left, right, disp, out.get("valid_mask"),
-                              None if mask is None else mask[0])
+    dms = views is not None and len(views) > 1
+    if dms:
+        if 1.0 not in views:  # type: ignore[operator]
+            raise ValueError("pasmnet_loss: views must hold the real right view at 1.0")
+        loss_p = min_photometric_loss(left, views, disp, out.get("valid_mask"),  # type: ignore[arg-type]
+                                      None if mask is None else mask[0])
+    else:
+        loss_p = photometric_loss(left, right, disp, out.get("valid_mask"),
+                                  None if mask is None else mask[0])
     loss_s = smoothness_loss(disp, left)
     loss_pam_p = pam_photometric_loss(left, right, pam["att"], pam["valid"], mask)
     loss_pam_c = pam_cycle_loss(pam["att_cycle"], pam["valid"])
@@ -155,4 +207,6 @@ def pasmnet_loss(out: Mapping, left: Tensor, right: Tensor, smoothness_weight: f
     logs = {"loss": float(total.detach()), "photometric": float(loss_p.detach()),
             "smoothness": float(loss_s.detach()), "pam_photometric": float(loss_pam_p.detach()),
             "pam_cycle": float(loss_pam_c.detach()), "pam_smoothness": float(loss_pam_s.detach())}
+    if dms:
+        logs["dms_min"] = logs["photometric"]
     return total, logs
