@@ -276,7 +276,7 @@ def convergence_table(runs: RowRuns, backbones: Sequence[str], steps: int,
     body = []
     for bb, short, long, d, word in convergence_rows(runs, backbones, steps, long_steps):
         interval = (f"[{_signed(d.lo)}, {_signed(d.hi)}]" if math.isfinite(d.lo) else "n < 2")
-        mde = _signed(d.mde).lstrip("+") if math.isfinite(d.mde) else "–"
+        mde = _signed(d.mde).lstrip("+") if math.isfinite(d.mde) else "n/a"
         body.append([bb, f"{short.text(3)} (n {short.n})", f"{long.text(3)} (n {long.n})",
                      _signed(d.diff), interval, mde, f"**{word}**"])
     return table(["backbone", f"EPE All, {steps} steps", f"EPE All, {long_steps} steps",
