@@ -12,13 +12,10 @@ from __future__ import annotations
 
 import sys
 
-from dms_ray.cli import OUTPUT, TRACKING_URI, Flag, config_from_args, fail, job_parser
+from dms_ray.cli import config_from_args, fail, job_parser
 from dms_ray.data.views_io import MissingViewError
 from dms_ray.sweep import SweepConfig, SweepError, run_sweep
-
-FLAGS = (OUTPUT, TRACKING_URI, Flag("resume", "start a new sweep even if the last run of this one "
-                                     "was killed (default: it resumes)", name="no-resume",
-                                     switch=True, value="false"))
+from dms_ray.sweep.config import FLAGS
 
 
 def main(argv: list[str] | None = None) -> int:

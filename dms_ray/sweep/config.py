@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
 from dms_ray.config import ConfigError, load_config, replace
 from dms_ray.generate.plan import GenerateConfig
 from dms_ray.tracking import TrackingConfig
@@ -187,3 +188,9 @@ def dotted(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[name] = list(value) if isinstance(value, tuple) else value
     return out
+
+
+#: The sweep job's flags (``jobs/sweep.py``), each setting one config key.
+FLAGS = (OUTPUT, TRACKING_URI,
+         Flag("resume", "start a new sweep even if this one's last run was killed (default: "
+                        "it resumes)", name="no-resume", switch=True, value="false"))
