@@ -167,7 +167,7 @@ def _actor_cpus(cfg: GenerateConfig, units: int) -> str:
     from dms_ray.distributed.cluster import node_resources
     from dms_ray.distributed.generate import actor_threads, model_bytes, plan_actors
 
-    _, res = plan_actors(cfg, node_resources(), units, model_bytes(cfg.model))
+    _, res = plan_actors(cfg, node_resources(), units, model_bytes(cfg.model, cfg.unet))
     return f"{res['num_cpus']:g} CPU, {actor_threads(cfg, res)} torch thread(s) each"
 
 

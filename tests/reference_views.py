@@ -16,6 +16,10 @@ The tolerance (:data:`TOLERANCE`) is set from both sides (measured on the 9 refe
   instead of rounding to uint8: 1 DN on 49.5-50.3 % (51.1 dB, so only the fraction catches it).
   Each fails the check on every view; ``tests/test_generator_reference.py`` shows it on every run.
 
+The bundled model records the conventions it was trained with (``dms-ray``: padded prompts,
+rounding; dms_ray/generator/conventions.py), so the authors' conventions, the default for
+models that record none, leave these references as they are.
+
 Regenerate the references (for a deliberate change of the default conventions, in the same
 commit that makes it, saying so in its message) with::
 

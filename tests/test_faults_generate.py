@@ -130,3 +130,53 @@ def test_lost_node_costs_only_a_rerun_of_its_units(two_nodes, shards, tmp_path):
     assert job.returncode == 0, log
     summary = assert_exactly_once(out)
     assert summary["written"] == N
+
+
+def test_a_second_job_on_the_same_folder_is_refused_and_the_first_finishes(one_node, shards,
+                                                                          tmp_path):
+    import time
+
+    out = tmp_path / "out"
+    first = one_node.run_job(_args(shards, out, "actors=1"))
+    wait_for(lambda: (out / ".dms-ray-lease.json").is_file(), 300, "the first job's lease", first)
+    t0 = time.monotonic()
+    second = one_node.run_job(_args(shards, out, "actors=1"))
+    log2, _ = second.communicate(timeout=120)
+    refused_after = time.monotonic() - t0
+    assert second.returncode == 2, log2
+    assert "another job is writing this output folder" in log2 and "pid" in log2, log2
+    assert refused_after < 60, refused_after  # seconds (most of it Python imports), not a run
+    assert first.poll() is None  # the refusal did not disturb the first job
+    log1, _ = first.communicate(timeout=600)
+    assert first.returncode == 0, log1
+    summary = assert_exactly_once(out)
+    assert summary["written"] == N
+    assert not (out / ".dms-ray-lease.json").exists()  # released at the end
+
+
+def test_an_aborted_pipeline_is_accounted_for_and_fails_the_job(one_node, shards, tmp_path):
+    """Every actor fails to load the model (a truncated text-encoder file the driver's checks
+    do not read): Ray Data stops the pipeline; the job still writes its summary and error rows, ends
+    its MLflow run FAILED with the reason, and exits 1."""
+    import shutil
+
+    import mlflow
+
+    from dms_ray.generate.plan import model_folder
+
+    model = tmp_path / "broken_tiny"
+    shutil.copytree(model_folder("tiny"), model)
+    weights = model / "text_encoder" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:200])
+    out, uri = tmp_path / "out", f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = [a for a in _args(shards, out, "actors=1") if a != "tracking.enabled=no"]
+    job = one_node.run_job([*args, "--model", str(model), "--tracking-uri", uri])
+    log, _ = job.communicate(timeout=600)
+    assert job.returncode == 1, log
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["aborted"] and summary["written"] == 0 and summary["failed"] == N
+    errors = (out / "errors" / "errors.csv").read_text().splitlines()
+    assert len(errors) == N + 1 and all(",lost," in line for line in errors[1:])
+    (run,) = mlflow.MlflowClient(uri).search_runs(
+        [mlflow.MlflowClient(uri).get_experiment_by_name("dms-generate").experiment_id])
+    assert run.info.status == "FAILED" and run.data.tags["aborted"]

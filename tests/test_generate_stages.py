@@ -16,7 +16,7 @@ from dms_ray.data.synthetic_set import to_stereo_sample
 from dms_ray.generate.inputs import list_shard_input
 from dms_ray.generate.outputs import TIMING_FIELDS, stage_seconds
 from dms_ray.generate.plan import GenerateConfig, work_units
-from dms_ray.generate.stages import ACTOR_FIELDS, STATUS_SCHEMA, PrepareUnits, ViewWriter
+from dms_ray.generate.stages import ACTOR_FIELDS, STATUS_SCHEMA, PrepareUnits, ViewWriter, unit_rows
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +52,9 @@ def test_writer_sets_its_threads_and_never_samples_two_units_at_once(small_model
                                              "views=[ll,rr]", "steps=1", "pictures=0"])
     todo = {sid: ["ll", "rr"] for sid in ids}
     units = work_units(ids, 2)
-    prepare = PrepareUnits(units, todo, sources)
-    batches = [prepare({"unit": [i]}) for i in range(len(units))]
+    prepare = PrepareUnits()
+    batches = [prepare({"unit": [r["unit"]], "work": [r["work"]]})
+               for r in unit_rows(units, todo, sources)]
     assert all(b.column("decode_s").to_pylist()[0] > 0 for b in batches)
 
     writer = ViewWriter(cfg, frozenset(), "cpu", None, threads=3)

@@ -3,7 +3,8 @@ tolerance of ``tests/reference_views.py`` catches a real change.
 
 ``tests/test_generate.py::test_bundled_generator_output_is_pinned`` guards the whole job on a Ray
 cluster; this file runs the same samples through the bare sampler (seconds) and checks that one
-more step, another seed, or floor instead of rounding each moves the views beyond the tolerance.
+more step, another seed, floor instead of rounding, or the authors' conventions instead of the
+dms-ray ones the bundled model records each moves the views beyond the tolerance.
 """
 
 from __future__ import annotations
@@ -61,9 +62,14 @@ def _floor_to_uint8(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
-@pytest.mark.parametrize("change", ["one more step", "another seed", "floor instead of round"])
+@pytest.mark.parametrize("change", ["one more step", "another seed", "floor instead of round",
+                                    "the authors' conventions"])
 def test_a_deliberate_small_change_fails_the_tolerance(generator, inputs, change, monkeypatch):
-    if change == "one more step":
+    """The bundled model keeps the conventions it records (dms-ray's: padded prompts, round);
+    sampling it with the authors' (the default for models that record none) is a change."""
+    if change == "the authors' conventions":
+        got = _views(DMSGenerator(load("tiny", conventions="authors")), inputs)
+    elif change == "one more step":
         got = _views(generator, inputs, steps=REFERENCE_RUN["steps"] + 1)
     elif change == "another seed":
         got = _views(generator, inputs, seed=REFERENCE_RUN["seed"] + 1)

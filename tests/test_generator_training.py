@@ -168,6 +168,16 @@ def test_no_shards_is_a_clear_error_before_training(tmp_path):
         shard_files([])
 
 
+def test_a_validation_split_that_selects_nothing_is_an_error_naming_the_splits(shards, tmp_path):
+    from dms_ray.generator.loop import LocalContext
+
+    ctx = LocalContext(job_config(shards, tmp_path / "o", **{"data.val_split": "training"}))
+    with pytest.raises(TrainDataError, match=r"data.val_split 'training' selects no row .*"
+                                             r"its splits: train, val"):
+        ctx.val_samples()
+    assert len(LocalContext(job_config(shards, tmp_path / "o")).val_samples()) == 1
+
+
 def test_bad_model_folder_is_refused_before_training(shards, tmp_path):
     from dms_ray.generator.model import ModelLoadError
 

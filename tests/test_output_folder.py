@@ -52,3 +52,43 @@ def test_duplicate_cleanup_keeps_the_row_of_this_runs_recipe(tmp_path):
     write_part(tmp_path, [_row("s2", "ll", "other")]).rename(tmp_path / "part-2.parquet")
     assert remove_duplicate_views(tmp_path, keys={"ll": "new"}) == 1
     assert views_on_disk(tmp_path)[("s2", "ll")] == ["old"]
+
+
+def _cfg(tmp_path, *overrides):
+    from dms_ray.config import load_config
+    from dms_ray.generate.plan import GenerateConfig
+
+    return load_config(GenerateConfig, None, [f"input={tmp_path / 'in'}",
+                                              f"output={tmp_path / 'out'}", *overrides])
+
+
+def test_overwrite_refuses_a_symlinked_views_folder_and_deletes_nothing(tmp_path):
+    import pytest
+
+    from dms_ray.distributed.generate import OutputFolderError, _prepare_output
+
+    elsewhere = tmp_path / "precious"
+    elsewhere.mkdir()
+    (elsewhere / "part-x.parquet").write_bytes(b"someone's views")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "views").symlink_to(elsewhere, target_is_directory=True)
+    with pytest.raises(OutputFolderError, match=r"views is a symbolic link .*precious"):
+        _prepare_output(_cfg(tmp_path, "overwrite=true"), out)
+    assert (elsewhere / "part-x.parquet").read_bytes() == b"someone's views"
+    (out / "png").mkdir()  # a real folder is cleared as before
+    (out / "views").unlink()
+    _prepare_output(_cfg(tmp_path, "overwrite=true"), out)
+    assert not (out / "png").exists()
+
+
+def test_start_up_quarantines_before_anything_reads_the_parts(tmp_path):
+    from dms_ray.distributed.generate import _prepare_output
+
+    out = tmp_path / "out"
+    (out / "views").mkdir(parents=True)
+    (out / "views" / "part-bad.parquet").write_bytes(b"not parquet")
+    rows = _prepare_output(_cfg(tmp_path), out)
+    assert [r["stage"] for r in rows] == ["quarantine"]
+    assert (out / QUARANTINE / "part-bad.parquet").is_file()
+    assert views_on_disk(out / "views") == {}

@@ -48,6 +48,7 @@ SCHEDULER = {  # SD2 768-v's scheduler_config.json, as a DDPM scheduler
     "steps_offset": 1, "prediction_type": "v_prediction",
 }
 H, W = 64, 128  # multiples of the 64-pixel latent multiple: no padding
+SD_WORDS = ("to", "left", "right")
 
 
 @pytest.fixture(scope="module")
@@ -59,11 +60,12 @@ def sd_folder(tmp_path_factory):
     torch.manual_seed(0)
     UNet2DConditionModel(**UNET).save_pretrained(folder / "unet")
     AutoencoderKL(**VAE).save_pretrained(folder / "vae")
+    # "to", "left", "right" one token each, as in SD2's CLIP vocabulary: "to right" is 4 tokens
+    tok = byte_level_clip_tokenizer(folder / "tokenizer", max_length=77, words=SD_WORDS)
     CLIPTextModel(CLIPTextConfig(
-        vocab_size=514, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+        vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
         num_attention_heads=2, max_position_embeddings=77, bos_token_id=512, eos_token_id=513,
         pad_token_id=513)).save_pretrained(folder / "text_encoder")
-    byte_level_clip_tokenizer(folder / "tokenizer")
     (folder / "scheduler").mkdir()
     (folder / "scheduler" / "scheduler_config.json").write_text(json.dumps(SCHEDULER))
     return folder
@@ -83,8 +85,10 @@ def _images(seed: int, n: int = 1) -> torch.Tensor:
 
 
 def _uint8(x: torch.Tensor) -> np.ndarray:
-    """[3, H, W] in [-1, 1] -> uint8 (H, W, 3), rounding as the sampler does."""
-    return np.clip((x.permute(1, 2, 0).numpy() + 1.0) * 127.5 + 0.5, 0, 255).astype(np.uint8)
+    """[3, H, W] in [-1, 1] -> uint8 (H, W, 3), floored as the sampler does for an SD folder
+    (the authors' conventions: clip to [0, 1], x 255, truncate)."""
+    unit = np.clip((x.permute(1, 2, 0).numpy() + 1.0) / 2.0, 0.0, 1.0)
+    return (unit * 255).astype(np.uint8)
 
 
 def test_loaded_as_an_sd2_dms_model(model):

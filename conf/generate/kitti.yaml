@@ -8,6 +8,10 @@ dataset: shards
 output: /data/views/kitti2015
 model: /data/models/dms-sd2-kitti
 views: [ll, rr, c]
+# the authors' inference conventions (dms_ray/generator/conventions.py): frames
+# zero-padded at the bottom / right to their fixed size, KITTI 375x1242 (and the other KITTI sizes) -> 384x1248
+conventions: auto     # the model's recorded ones, else the authors' (SD2 + --unet)
+pad_to: [384, 1248]
 steps: 32
 scheduler: ddpm
 batch_size: 2

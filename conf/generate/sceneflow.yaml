@@ -7,6 +7,10 @@ dataset: flyingthings3d
 output: /data/views/sceneflow
 model: /data/models/dms-sd2-sceneflow
 views: [ll, rr, c]
+# the authors' inference conventions (dms_ray/generator/conventions.py): frames
+# zero-padded at the bottom / right to their fixed size, SceneFlow 540x960 -> 576x960
+conventions: auto     # the model's recorded ones, else the authors' (SD2 + --unet)
+pad_to: [576, 960]
 steps: 50
 scheduler: ddpm
 batch_size: 2

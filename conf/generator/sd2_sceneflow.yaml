@@ -10,6 +10,7 @@ name: sd2-sceneflow
 model:
   pretrained: /path/to/stable-diffusion-2
   widen_mode: copy_half
+  conventions: auto       # an SD2 folder: the authors' (unpadded prompt tokens), recorded in dms.json
   gradient_checkpointing: true
 data:
   crop: [576, 960]

@@ -43,18 +43,26 @@ from dms_ray.distributed.cluster import (
     use_gpus,
 )
 from dms_ray.generate.inputs import bundled_sample_shards, detect_dataset, list_shard_input
-from dms_ray.generate.outputs import Summary, remove_duplicate_views, stage_seconds, write_errors
+from dms_ray.generate.lease import acquire
+from dms_ray.generate.outputs import (
+    Summary,
+    quarantine_foreign_parts,
+    remove_duplicate_views,
+    stage_seconds,
+    write_errors,
+)
 from dms_ray.generate.plan import (
     GenerateConfig,
     Plan,
     existing_views,
     generator_id,
-    model_folder,
+    model_bytes,
     plan_work,
+    run_conventions,
     view_keys,
     work_units,
 )
-from dms_ray.generate.stages import PrepareUnits, ViewWriter
+from dms_ray.generate.stages import PrepareUnits, ViewWriter, unit_rows
 
 log = logging.getLogger(__name__)
 
@@ -129,12 +137,6 @@ def calls_per_actor(units: int, actors: int) -> int:
     return 2 if units > 2 * actors else 1
 
 
-def model_bytes(name: str) -> float:
-    """Memory one actor's model takes, estimated without loading it: twice its weight files
-    (fp16 files load as fp32; fp32 files leave the same again for activations)."""
-    folder = model_folder(name)
-    files = [f for f in folder.rglob("*") if f.suffix in (".safetensors", ".bin", ".pt")]
-    return 2.0 * sum(f.stat().st_size for f in files if f.is_file())
 
 
 def actor_threads(cfg: GenerateConfig, res: dict[str, float], pinned: int = 0) -> int:
@@ -154,13 +156,24 @@ def pinned_threads() -> int:
 
 
 def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
-    # 1. check inputs, clean what killed runs left
-    cfg, output = _prepare_output(cfg)
+    """Generate the missing views of ``cfg.input`` into ``cfg.output`` holding the folder's
+    lease (:mod:`dms_ray.generate.lease`): a second job on the same folder is refused
+    (:class:`LeaseHeldError`) before it touches anything."""
+    cfg, output = _absolute_output(cfg)
+    with acquire(output) as lease:
+        log.info("%s: lease held by job %s", output, lease.job_id)
+        return _generate(cfg, output, progress)
+
+
+def _generate(cfg: GenerateConfig, output: Path, progress: bool) -> Summary:
+    # 1. clean what killed runs left (the lease is held: no live job is writing here)
+    quarantined = _prepare_output(cfg, output)
     if not ray.is_initialized():
         ray.init(log_to_driver=False)
     t0 = time.perf_counter()
     # 2. list the input (a bundled sample is first written as shards beside the output)
     ids, sources, loader, list_errors = _list_input(cfg, output)
+    list_errors = quarantined + list_errors
     n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
     # 3. resume: keep only what is missing for these parameters
     plan, gen_id, keys, before = _plan(cfg, output, ids, list_errors)
@@ -179,6 +192,7 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
     summary, errors = account(output, plan, keys, before, status, n_inputs, aborted)
     summary.seconds = time.perf_counter() - t0
     summary.stages = {**stages, "account_s": time.perf_counter() - t_account}
+    summary.conventions = run_conventions(cfg).describe(cfg.pad_to)
     write_errors(output, errors)
     summary.write(output)
     if cfg.tracking.enabled:
@@ -186,23 +200,42 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
     return summary
 
 
-def _prepare_output(cfg: GenerateConfig) -> tuple[GenerateConfig, Path]:
-    """The config with an absolute output folder, which exists, is cleared for ``--overwrite``
-    and holds no temporary files of killed runs."""
+def _absolute_output(cfg: GenerateConfig) -> tuple[GenerateConfig, Path]:
+    """The config with an absolute output folder (``--input`` and ``--output`` given)."""
     if not cfg.input:
         raise ValueError("--input is required")
     if not cfg.output:
         raise ValueError("--output is required")
     output = Path(cfg.output).resolve()
-    cfg = dataclasses.replace(cfg, output=str(output))
-    if cfg.overwrite and output.exists():
+    return dataclasses.replace(cfg, output=str(output)), output
+
+
+class OutputFolderError(ValueError):
+    """The output folder cannot be used as asked (e.g. ``--overwrite`` through a link)."""
+
+
+def _prepare_output(cfg: GenerateConfig, output: Path) -> list[dict[str, str]]:
+    """Clear the output for ``--overwrite`` (never through a symbolic link), remove dms-ray's
+    temporary files of killed runs and quarantine foreign or corrupt view parts; the error rows
+    of what was quarantined. Called holding the lease."""
+    if cfg.overwrite:
         for sub in ("views", "png", "pictures", "errors"):
-            shutil.rmtree(output / sub, ignore_errors=True)
+            target = output / sub
+            if target.is_symlink():
+                raise OutputFolderError(
+                    f"--overwrite: {target} is a symbolic link (to {os.readlink(target)}); "
+                    f"dms-ray does not delete through links: remove the link or its contents "
+                    f"yourself")
+            if target.exists():
+                shutil.rmtree(target)
     output.mkdir(parents=True, exist_ok=True)
     stale = remove_stale_temp_files(output)
     if stale:
         log.info("removed %d temporary file(s) left by an interrupted run", len(stale))
-    return cfg, output
+    quarantined = quarantine_foreign_parts(output / "views")
+    for row in quarantined:
+        log.warning("%s", row["message"])
+    return quarantined
 
 
 def _list_input(cfg: GenerateConfig, output: Path
@@ -234,15 +267,17 @@ def _plan(cfg: GenerateConfig, output: Path, ids: list[str], list_errors: list[d
     """(the plan of what is missing, the generator id, each view's params key, the views on
     disk before this run); writes ``manifest.json`` and ``config.yaml``."""
     views_dir = output / "views"
-    dupes = remove_duplicate_views(views_dir)
+    gen_id = generator_id(cfg.model, cfg.unet)
+    conventions = run_conventions(cfg)
+    keys = view_keys(cfg, gen_id, conventions)
+    dupes = remove_duplicate_views(views_dir, keys)  # a duplicate keeps this recipe's row
     if dupes:
         log.warning("%s: removed %d duplicate view row(s) left by an earlier run", views_dir, dupes)
-    gen_id = generator_id(cfg.model)
-    keys = view_keys(cfg, gen_id)
     before = existing_views(views_dir)
     plan = plan_work(ids, keys, before, cfg.overwrite, output)
     plan.errors = list_errors
-    manifest = {"generator": gen_id, "model": cfg.model,
+    manifest = {"generator": gen_id, "model": cfg.model, "unet": cfg.unet,
+                "conventions": conventions.describe(cfg.pad_to),
                 "views": {n: s.position for n, s in cfg.specs.items()},
                 "steps": cfg.steps, "scheduler": cfg.scheduler, "seed": cfg.seed, "params_keys": keys}
     atomic_write_bytes(output / "manifest.json", json.dumps(manifest, indent=2).encode())
@@ -258,14 +293,13 @@ def _run_pipeline(cfg: GenerateConfig, plan: Plan, units: list[list[str]], sourc
     or "", stage seconds)."""
     from tqdm import tqdm
 
-    n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model))
+    n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model, cfg.unet))
     threads = actor_threads(cfg, res, pinned_threads())
     log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
     picture_ids = frozenset(list(plan.todo)[: cfg.pictures])
-    ds = ray.data.from_items([{"unit": i} for i in range(len(units))],
-                             override_num_blocks=len(units))
-    ds = ds.map_batches(PrepareUnits(units, plan.todo, {s: sources[s] for s in plan.todo}, loader),
-                        batch_size=None, num_cpus=cfg.decode_cpus)
+    # each block carries its own unit's ids, views and sources: a task gets nothing else
+    ds = ray.data.from_items(unit_rows(units, plan.todo, sources), override_num_blocks=len(units))
+    ds = ds.map_batches(PrepareUnits(loader), batch_size=None, num_cpus=cfg.decode_cpus)
     # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
     # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready
     # took both units of a 2-unit job and the idle second actor was released)
@@ -305,11 +339,11 @@ def account(output: Path, plan: Plan, keys: dict[str, str], before: dict[tuple[s
     first): a sample is written when every view asked for it is on disk with this run's
     parameters; any other sample to do is failed, with its actor's message or "no output"."""
     views_dir = output / "views"
-    dupes = remove_duplicate_views(views_dir)
+    errors = list(plan.errors) + quarantine_foreign_parts(views_dir)  # appeared during the run
+    dupes = remove_duplicate_views(views_dir, keys)
     if dupes:
         log.warning("%s: removed %d duplicate view row(s)", views_dir, dupes)
     have = existing_views(views_dir)
-    errors = list(plan.errors)
     written, new_views, workers = 0, 0, {}
     for sid, names in plan.todo.items():
         row = status.get(sid, {})

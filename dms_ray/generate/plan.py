@@ -18,6 +18,8 @@ from typing import Literal
 
 from dms_ray.cli import OUTPUT, TRACKING_URI, Flag
 from dms_ray.data.shards import ShardError
+from dms_ray.generator.conventions import DMS_RAY, Conventions, check_pad_to
+from dms_ray.generator.conventions import resolve as resolve_conventions
 from dms_ray.generator.fast import SamplerOptions
 from dms_ray.generator.schedulers import SchedulerKind
 from dms_ray.tracking import TrackingConfig
@@ -32,7 +34,18 @@ class GenerateConfig:
     dataset: str = "auto"  # "auto", "shards", "sample", or a layout name from dms_ray.data.layouts
     split: str | None = None  # layout split filter (e.g. "training")
     output: str = ""
-    model: str = "tiny"  # "tiny" (bundled) or a DMS checkpoint folder
+    # "tiny" (bundled), a DMS model folder, or a Stable Diffusion folder with ``unet``
+    model: str = "tiny"
+    # a DMS UNet folder used with ``model``'s other components (the authors' released weights:
+    # PATH, PATH/unet or PATH/unet/unet holds its config.json); "" = the model's own UNet
+    unet: str = ""
+    widen: bool = False  # sample from a plain SD folder's widened (untrained) UNet: tests only
+    # auto: what the model records (dms.json), else the authors' (dms_ray/generator/
+    # conventions.py); authors / dms-ray force one set
+    conventions: Literal["auto", "authors", "dms-ray"] = "auto"
+    # the authors' padded size [H, W] (KITTI 384x1248, SceneFlow 576x960, Sintel 440x1024);
+    # empty = the next multiple of the model's latent multiple (64 for SD2). authors only
+    pad_to: tuple[int, ...] = ()
     views: tuple[str, ...] = ("ll", "rr", "c")
     # The bundled model's fastest setting within 0.3 dB of DDIM / DDPM at the paper's 32 steps
     # (benchmarks/solver_study.py; its model card). kitti / sceneflow / sintel.yaml keep the
@@ -69,6 +82,9 @@ class GenerateConfig:
             raise ValueError("cpus_per_actor must be 'auto' or >= 0 and decode_cpus in (0, 1]")
         if self.threads < 0:
             raise ValueError("threads must be >= 0 (0 = the actor's CPUs)")
+        check_pad_to(self.pad_to)
+        if self.unet and self.model == "tiny":
+            raise ValueError("unet: give --model the Stable Diffusion folder the UNet goes with")
         real = [v.name for v in self.specs.values() if not v.is_generated]  # parses: a bad name fails here
         if real:
             raise ValueError(f"views {real} are real views, not generated ones")
@@ -80,21 +96,44 @@ class GenerateConfig:
 
 
 def params_key(generator_id: str, spec: ViewSpec, steps: int, scheduler: str, seed: int,
-               sampler: str = "") -> str:
+               sampler: str = "", conventions: str = "") -> str:
     """Identity of one generated view's recipe: same key = same pixels (up to float rounding).
 
     ``sampler``: ``SamplerOptions.pixel_key()`` (reduced precision, tiled VAE), so a resumed
-    run never mixes bf16 and fp32 views of one recipe; "" (fp32, whole images) adds nothing."""
+    run never mixes bf16 and fp32 views of one recipe; "" (fp32, whole images) adds nothing.
+    ``conventions``: :func:`conventions_key` ("" for dms-ray's, whose keys predate it)."""
     recipe = [generator_id, spec.source, spec.prompt, round(spec.rescale, 9), steps, scheduler,
               seed]
-    text = json.dumps(recipe + ([sampler] if sampler else []))
+    extra = [sampler] if sampler else []
+    if conventions:
+        extra = [sampler, conventions]
+    text = json.dumps(recipe + extra)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def view_keys(cfg: GenerateConfig, gen_id: str) -> dict[str, str]:
+def run_conventions(cfg: GenerateConfig) -> Conventions:
+    """The conventions the run samples with, from config files only (the actors' model gets
+    the same: :func:`dms_ray.generator.conventions.resolve` of what the model records)."""
+    from dms_ray.generator.folders import recorded_conventions
+
+    folder = model_folder(cfg.model)
+    return resolve_conventions(cfg.conventions, recorded_conventions(folder, cfg.unet or None))
+
+
+def conventions_key(conv: Conventions, pad_to: tuple[int, ...]) -> str:
+    """The conventions' part of :func:`params_key`: "" for dms-ray's (so the keys of views made
+    before conventions existed still match), else the name and the padded size."""
+    if conv.name == DMS_RAY:
+        return ""
+    return f"{conv.name}:{'x'.join(str(v) for v in pad_to) or 'multiple'}"
+
+
+def view_keys(cfg: GenerateConfig, gen_id: str, conv: Conventions | None = None
+              ) -> dict[str, str]:
     """View name -> :func:`params_key` for every requested view."""
     sampler = cfg.sampler.pixel_key()
-    return {n: params_key(gen_id, s, cfg.steps, cfg.scheduler, cfg.seed, sampler)
+    ckey = conventions_key(conv or run_conventions(cfg), cfg.pad_to)
+    return {n: params_key(gen_id, s, cfg.steps, cfg.scheduler, cfg.seed, sampler, ckey)
             for n, s in cfg.specs.items()}
 
 
@@ -105,11 +144,31 @@ def model_folder(name: str) -> Path:
     return ASSETS / "tiny" if name == "tiny" else Path(name)
 
 
-def generator_id(name: str) -> str:
+def model_bytes(name: str, unet: str = "") -> float:
+    """Memory one actor's model takes, estimated without loading it: twice its weight files
+    (fp16 files load as fp32; fp32 files leave the same again for activations), counting every
+    component it loads (a linked folder, a base model's, a separate ``unet``)."""
+    from dms_ray.generator.folders import weight_bytes
+
+    return 2.0 * weight_bytes(model_folder(name), unet or None)
+
+
+def generator_id(name: str, unet_path: str = "") -> str:
     """A stable id for a generator checkpoint, from its UNet files (names, sizes, first MiB),
-    without loading the weights: "tiny-<digest>" or "<folder name>-<digest>"."""
+    without loading the weights: "tiny-<digest>" or "<folder name>-<digest>" (with a separate
+    ``unet_path``: that UNet's files and its folder's name)."""
     folder = model_folder(name)
     unet = folder / "unet"
+    if unet_path:
+        from dms_ray.generator.folders import ModelLoadError, unet_dir
+
+        try:
+            unet = unet_dir(unet_path)
+        except ModelLoadError as exc:
+            raise FileNotFoundError(str(exc)) from exc
+        name, folder = "", Path(unet_path).expanduser().resolve()
+    elif not (unet / "config.json").is_file() and (unet / "unet" / "config.json").is_file():
+        unet = unet / "unet"
     if not unet.is_dir():
         raise FileNotFoundError(f"{folder}: no unet/ folder (not a DMS checkpoint)")
     h = hashlib.sha256()
@@ -179,7 +238,17 @@ FLAGS = (
     Flag("dataset", "auto (shards, a sample name, or left/ + right/ folders), shards, sample, or a "
          "layout: generic, kitti2012, kitti2015, kitti_raw, flyingthings3d, sintel, middlebury2014"),
     OUTPUT, TRACKING_URI,
-    Flag("model", "'tiny' (bundled) or a DMS checkpoint folder"),
+    Flag("model", "'tiny' (bundled), a DMS model folder, or a Stable Diffusion 2 folder with "
+         "--unet"),
+    Flag("unet", "a DMS UNet folder (the authors' released weights; PATH, PATH/unet or "
+         "PATH/unet/unet) used with --model's VAE, text encoder, tokenizer and scheduler",
+         metavar="PATH"),
+    Flag("widen", "allow a plain Stable Diffusion --model without --unet: its UNet widened, "
+         "untrained (for tests)", switch=True),
+    Flag("conventions", "auto (the model's recorded ones, else the authors'), authors or "
+         "dms-ray: prompt tokens, padding, rescale order, uint8 rounding"),
+    Flag("pad_to", "authors' conventions: pad every frame with zeros to H,W (KITTI 384,1248; "
+         "SceneFlow 576,960; Sintel 440,1024); default the next multiple of 64", metavar="H,W"),
     Flag("views", "comma-separated views: names ll,rr,c,t13,t23,ll*,rr* (ll*/rr*: X = 0.5, "
          "s = -2 / 3), positions 0.75 / p-3, or recipes SOURCE SIGN xX: l+x2 (= c: left, to "
          "right, X = 2), r+x0.5 (= rr*), l-x0.5 (= ll*), any X > 0"),

@@ -21,6 +21,7 @@ writes, or waiting (:func:`dms_ray.generate.outputs.stage_seconds`).
 from __future__ import annotations
 
 import os
+import pickle
 import socket
 import time
 from collections.abc import Callable, Mapping
@@ -86,64 +87,78 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
+def unit_rows(units: list[list[str]], todo: Mapping[str, list[str]],
+              sources: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """One dataset row per work unit, carrying only that unit's work: ``{"unit": i, "work":
+    pickled [(sample_id, views to do, source), ...]}``. A decode task thus receives its own
+    unit and nothing else (a function closing over every sample's source pickled to 137 MB at
+    10^6 samples, deserialised by every task). Pickle: the rows pass only between this job's
+    driver and its tasks."""
+    return [{"unit": i, "work": pickle.dumps([(sid, list(todo[sid]), sources[sid]) for sid in ids])}
+            for i, ids in enumerate(units)]
+
+
 class PrepareUnits:
-    """Batch fn: work-unit numbers (column ``unit``) -> raw rows of their samples, in order.
+    """Batch fn: rows of :func:`unit_rows` (columns ``unit``, ``work``) -> raw rows of their
+    samples, in order.
 
-    ``sources`` maps each sample to its shard file (``loader is None``) or to a dataset-layout
-    reference that ``loader`` turns into a sample. A bad sample or an unreadable file becomes an
-    error row, never an exception."""
+    Each sample's source is its shard file (``loader is None``) or a dataset-layout reference
+    that ``loader`` turns into a sample. A bad sample or an unreadable file becomes an error
+    row, never an exception."""
 
-    def __init__(self, units: list[list[str]], todo: dict[str, list[str]], sources: dict[str, Any],
-                 loader: Callable[[Any], StereoSample] | None = None) -> None:
-        self.units = units
-        self.todo = todo
-        self.sources = sources
+    def __init__(self, loader: Callable[[Any], StereoSample] | None = None) -> None:
         self.loader = loader
 
     def __call__(self, batch: dict[str, Any]) -> pa.Table:
         t0 = time.perf_counter()
         rows = []
-        for unit in batch["unit"]:
-            rows.extend(self._unit(self.units[int(unit)]))
+        for blob in batch["work"]:
+            work = pickle.loads(blob)
+            todo = {sid: views for sid, views, _ in work}
+            sources = {sid: source for sid, _, source in work}
+            rows.extend(self._unit([sid for sid, _, _ in work], todo, sources))
         table = pa.Table.from_pylist(rows, schema=RAW_SCHEMA)
         share = (time.perf_counter() - t0) / max(1, len(rows))
         return table.append_column("decode_s", pa.array([share] * len(rows), pa.float64()))
 
-    def _unit(self, ids: list[str]) -> list[dict[str, Any]]:
+    def _unit(self, ids: list[str], todo: dict[str, list[str]], sources: dict[str, Any]
+              ) -> list[dict[str, Any]]:
         loaded: dict[str, dict[str, Any]] = {}
         if self.loader is None:
             by_file: dict[str, list[str]] = {}
             for sid in ids:
-                by_file.setdefault(str(self.sources[sid]), []).append(sid)
+                by_file.setdefault(str(sources[sid]), []).append(sid)
             for f, fids in by_file.items():
-                loaded.update(self._from_shard(f, fids))
+                loaded.update(self._from_shard(f, fids, todo))
         else:
             for sid in ids:
                 try:
-                    loaded[sid] = raw_row(self.loader(self.sources[sid]), self.todo[sid])
+                    loaded[sid] = raw_row(self.loader(sources[sid]), todo[sid])
                 except Exception as exc:  # a bad sample is recorded, never fatal
-                    loaded[sid] = error_row(sid, self.todo[sid], str(exc))
+                    loaded[sid] = error_row(sid, todo[sid], str(exc))
         return [loaded[sid] for sid in ids]
 
-    def _from_shard(self, file: str, ids: list[str]) -> dict[str, dict[str, Any]]:
+    @staticmethod
+    def _from_shard(file: str, ids: list[str], todo: dict[str, list[str]]
+                    ) -> dict[str, dict[str, Any]]:
         out: dict[str, dict[str, Any]] = {}
         try:
             table = pq.read_table(file, columns=SHARD_COLUMNS, filters=[("sample_id", "in", ids)])
             rows = table.to_pylist()
         except Exception as exc:  # pyarrow raises several types for a damaged file
-            return {sid: error_row(sid, self.todo[sid], f"{file}: unreadable: {exc}")
+            return {sid: error_row(sid, todo[sid], f"{file}: unreadable: {exc}")
                     for sid in ids}
         for row in rows:
             sid = str(row["sample_id"])
-            if sid in out or sid not in self.todo:
+            if sid in out or sid not in todo:
                 continue
             try:
-                out[sid] = raw_row(decode_sample(row, with_views=False), self.todo[sid])
+                out[sid] = raw_row(decode_sample(row, with_views=False), todo[sid])
             except Exception as exc:
-                out[sid] = error_row(sid, self.todo[sid], str(exc))
+                out[sid] = error_row(sid, todo[sid], str(exc))
         for sid in ids:
             if sid not in out:
-                out[sid] = error_row(sid, self.todo[sid], f"{file}: sample not found")
+                out[sid] = error_row(sid, todo[sid], f"{file}: sample not found")
         return out
 
 
@@ -171,16 +186,19 @@ class ViewWriter:
         self.cfg = cfg
         self.output = Path(cfg.output)
         dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.model = load(cfg.model)
+        self.model = load(cfg.model, unet=cfg.unet or None, widen=cfg.widen,
+                          conventions=cfg.conventions)
         if dev != "cpu":
             self.model.to(dev)
-        # the sampler's options (precision, channels-last, compile, VAE tiling) come from cfg
+        # the sampler's options (precision, channels-last, compile, VAE tiling) come from cfg,
+        # the conventions from the model (as resolved from cfg.conventions and its dms.json)
         self.generator = DMSGenerator(self.model, max_batch=cfg.unet_batch,
-                                      options=cfg.sampler)
+                                      options=cfg.sampler, pad_to=cfg.pad_to or None)
         self.specs = cfg.specs
-        self.gen_id = gen_id or generator_id(cfg.model)
+        self.gen_id = gen_id or generator_id(cfg.model, cfg.unet)
         # the params key of each view: the driver's (``keys``), else computed here
-        self.keys = dict(keys) if keys is not None else view_keys(cfg, self.gen_id)
+        self.keys = (dict(keys) if keys is not None
+                     else view_keys(cfg, self.gen_id, self.model.conventions))
         self.picture_ids = picture_ids
         self.worker = worker_name()
         # Every sampling runs on this one thread: OpenMP keeps one thread team per calling

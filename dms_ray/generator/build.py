@@ -28,6 +28,8 @@ def build_model(cfg: GeneratorJobConfig) -> DMSModel:
         model = load("tiny", m.prediction_type)
     else:
         model = load_sd(m.pretrained, m.prediction_type, m.widen_mode)
+    if m.conventions != "auto":  # training tokenises as the model will be sampled
+        model.conventions = m.conventions
     if m.gradient_checkpointing:
         model.unet.enable_gradient_checkpointing()
     return model

@@ -24,6 +24,10 @@ class ModelConfig:
     widen_mode: Literal["copy_half", "zero_cond"] = "copy_half"
     tiny_seed: int = 0
     gradient_checkpointing: bool = False
+    # how prompts are tokenised in training (and recorded in dms.json for sampling): auto = the
+    # model's own (authors' for a Stable Diffusion folder, dms-ray's for the tiny preset);
+    # authors / dms-ray (dms_ray/generator/conventions.py)
+    conventions: Literal["auto", "authors", "dms-ray"] = "auto"
 
 
 @dataclass(frozen=True)

@@ -116,13 +116,23 @@ class LocalContext(BaseLocalContext):
                 yield [pairs[j] for j in order[i:i + b]]
 
     def val_samples(self) -> list[StereoSample]:
+        """Up to ``val.max_samples`` samples of ``data.val_split``; a split that selects no row
+        is a :class:`TrainDataError` naming it and the splits the shards have."""
         out: list[StereoSample] = []
+        if self.cfg.val.max_samples <= 0:
+            return out
+        seen: set[str] = set()
         for f in shard_files(self.cfg.data.shards):
             for row in iter_rows(f):
+                seen.add(str(row.get("split")))
                 if row.get("split") == self.cfg.data.val_split:
                     out.append(decode_sample(row))
                     if len(out) >= self.cfg.val.max_samples:
                         return out
+        if not out:
+            raise TrainDataError(f"data.val_split {self.cfg.data.val_split!r} selects no row of "
+                                 f"{', '.join(self.cfg.data.shards)}; its splits: "
+                                 f"{', '.join(sorted(seen)) or 'none'}")
         return out
 
 

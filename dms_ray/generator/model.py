@@ -7,8 +7,11 @@ frozen. :class:`DMSModel` holds the five components and the few operations the t
 the sampler need. Two ways in:
 
 - :func:`load_sd` / :func:`load` — any local SD-family diffusers folder (SD 1.5, SD 2 / 2.1 at 512
-  or 768: ``unet/ vae/ text_encoder/ tokenizer/ scheduler/``), or a DMS checkpoint written by
-  :meth:`DMSModel.save` (``dms.json`` beside the components, UNet already ``2C`` channels).
+  or 768: ``unet/ vae/ text_encoder/ tokenizer/ scheduler/``), with a separate DMS UNet folder
+  (``unet=``: the authors' released weights), or a DMS checkpoint written by
+  :meth:`DMSModel.save` (``dms.json`` beside the components, UNet already ``2C`` channels);
+  the folder rules are in :mod:`dms_ray.generator.folders`, the conventions a model is
+  tokenised and sampled with in :mod:`dms_ray.generator.conventions`.
 - :func:`dms_ray.generator.tiny.build_tiny` — the offline tiny preset (same class, same code path).
 """
 
@@ -23,19 +26,26 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from dms_ray.generator import conventions as conv
+from dms_ray.generator.folders import (
+    COMPONENTS,
+    DMS_FILE,
+    DMS_FORMAT,
+    ModelLoadError,
+    base_model_dir,
+    inspect_model_folder,
+    read_json,
+)
 from dms_ray.generator.schedulers import scheduler_from_config
 from dms_ray.generator.tiny_vae import PixelUnshuffleVAE
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
 PREDICTION_TYPES: tuple[str, ...] = ("epsilon", "v_prediction", "sample")
-COMPONENTS: tuple[str, ...] = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
-DMS_FILE = "dms.json"
-DMS_FORMAT = "dms-ray-generator"
-FORMAT_VERSION = 1
-
-
-class ModelLoadError(ValueError):
-    """A model folder that cannot be loaded as an SD-family or DMS generator."""
+# version 2 records the conventions the model was trained with (``conventions`` in dms.json);
+# a version 1 folder was trained with dms-ray's (conventions.recorded)
+FORMAT_VERSION = 2
+__all__ = ["COMPONENTS", "DMS_FILE", "DMS_FORMAT", "DMSModel", "ModelLoadError",
+           "inspect_model_folder", "load", "load_sd", "widen_conv_in"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -116,6 +126,7 @@ class DMSModel:
         scheduler_config: dict[str, Any],
         prediction_type: str | None = None,
         info: dict[str, Any] | None = None,
+        conventions: conv.Conventions | str | None = None,
     ) -> None:
         self.unet = unet
         self.vae = vae
@@ -133,8 +144,24 @@ class DMSModel:
                 f"UNet has {unet.config['in_channels']} input channels; a DMS UNet needs "
                 f"2 x {c} latent channels = {2 * c} (cat(z_ref, z_t))"
             )
-        self._prompt_cache: dict[tuple[str, str, torch.dtype], torch.Tensor] = {}
+        self._prompt_cache: dict[tuple[str, str, str, torch.dtype], torch.Tensor] = {}
+        # what the model was trained with (dms.json), else the authors' (conventions.py)
+        if conventions is None:
+            conventions = conv.resolve(conv.AUTO, self.info.get("conventions"))
+        self.conventions = conventions
         self.freeze_frozen()
+
+    @property
+    def conventions(self) -> conv.Conventions:
+        """The inference conventions (:mod:`dms_ray.generator.conventions`): how prompts are
+        tokenised here (training and sampling alike) and how the sampler treats images."""
+        return self._conventions
+
+    @conventions.setter
+    def conventions(self, value: conv.Conventions | str) -> None:
+        if isinstance(value, str):
+            value = conv.resolve(value, self.info.get("conventions"))
+        self._conventions = value
 
     # -- properties -------------------------------------------------------------------------
 
@@ -214,27 +241,65 @@ class DMSModel:
         z = latents.to(self.device, _module_dtype(self.vae)) / self.scaling_factor
         return self.vae.decode(z).sample
 
-    @torch.no_grad()
-    def prompt_embeds(self, prompts: Sequence[str]) -> torch.Tensor:
-        """Prompts -> ``[B, L, D]`` text-encoder states, one row per prompt (any batch size).
+    def prompt_ids(self, text: str) -> list[int]:
+        """The token ids of one prompt under the model's conventions (``authors``: no padding,
+        so "to right" is BOS, to, right, EOS with the CLIP tokenizer)."""
+        return conv.prompt_ids(self.tokenizer, text, self.conventions)
 
-        Each distinct text is encoded once per model/device/dtype and cached by its text (the
-        reference code's cache returned the first prompt's embedding for every prompt).
-        """
+    @torch.no_grad()
+    def _prompt_rows(self, prompts: Sequence[str]) -> list[torch.Tensor]:
         if isinstance(prompts, str):
             raise TypeError("prompt_embeds wants a list of prompts, got a single string")
         te_param = next(self.text_encoder.parameters())
         rows = []
         for text in prompts:
-            key = (text, str(te_param.device), te_param.dtype)
+            key = (text, self.conventions.prompt_padding, str(te_param.device), te_param.dtype)
             if key not in self._prompt_cache:
-                ids = self.tokenizer(
-                    [text], padding="max_length", max_length=self.tokenizer.model_max_length,
-                    truncation=True, return_tensors="pt",
-                ).input_ids.to(te_param.device)
+                ids = torch.tensor([self.prompt_ids(text)], device=te_param.device)
+                # the last hidden state, no attention mask (SD's and the authors' use)
                 self._prompt_cache[key] = self.text_encoder(ids)[0][0]  # [L, D]
             rows.append(self._prompt_cache[key])
+        return rows
+
+    def prompt_embeds(self, prompts: Sequence[str]) -> torch.Tensor:
+        """Prompts -> ``[B, L, D]`` text-encoder states, one row per prompt (any batch size).
+
+        Each distinct text is encoded once per model/device/dtype and cached by its text (the
+        reference code's cache returned the first prompt's embedding for every prompt). Unpadded
+        prompts of different token lengths do not stack: :meth:`prompt_condition` masks them.
+        """
+        rows = self._prompt_rows(prompts)
+        lengths = sorted({r.shape[0] for r in rows})
+        if len(lengths) > 1:
+            raise ValueError(f"prompts {sorted(set(prompts))} have {lengths} tokens (unpadded): "
+                             f"use prompt_condition, which masks the shorter ones")
         return torch.stack(rows, 0)  # [B, L, D]
+
+    def prompt_condition(self, prompts: Sequence[str]
+                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(states [B, L, D], encoder_attention_mask [B, L] or None)`` for a UNet call.
+
+        Prompts of one token length (always so when padded, and for "to left" / "to right"
+        with the CLIP tokenizer) stack as they are, mask None. Otherwise the shorter rows are
+        zero-filled to the longest and masked out of the cross-attention (diffusers adds
+        -10000 to their logits: exactly zero weight), so each prompt acts as if alone. A UNet
+        that also pools the text into its time embedding (``addition_embed_type="text"``)
+        ignores masks and is refused.
+        """
+        rows = self._prompt_rows(prompts)
+        n = max(r.shape[0] for r in rows)
+        if all(r.shape[0] == n for r in rows):
+            return torch.stack(rows, 0), None
+        if self.unet.config.get("addition_embed_type") == "text":
+            raise ValueError("prompts of different token lengths cannot be masked for a UNet "
+                             "with addition_embed_type='text'; use padded prompts "
+                             "(conventions dms-ray) for this model")
+        emb = rows[0].new_zeros((len(rows), n, rows[0].shape[1]))
+        mask = torch.zeros((len(rows), n), device=emb.device)
+        for i, r in enumerate(rows):
+            emb[i, : r.shape[0]] = r
+            mask[i, : r.shape[0]] = 1.0
+        return emb, mask
 
     # -- save / load ------------------------------------------------------------------------
 
@@ -283,13 +348,15 @@ class DMSModel:
             "components": comps,
             "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
             **meta,
+            "conventions": self.conventions.name,  # what it was trained / is sampled with
         }
         (folder / DMS_FILE).write_text(json.dumps(record, indent=2, sort_keys=True, default=str))
         return folder
 
     @classmethod
-    def load(cls, folder: str | Path, prediction_type: str | None = None) -> DMSModel:
-        return load_sd(folder, prediction_type=prediction_type)
+    def load(cls, folder: str | Path, prediction_type: str | None = None,
+             unet: str | Path | None = None) -> DMSModel:
+        return load_sd(folder, prediction_type=prediction_type, unet=unet)
 
 
 def _module_dtype(m: nn.Module) -> torch.dtype:
@@ -313,29 +380,8 @@ def _save_half(unet: nn.Module, path: Path) -> None:
 # --------------------------------------------------------------------------------------------
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ModelLoadError(f"{path}: unreadable JSON: {exc}") from exc
-
-
-def _component_dir(folder: Path, name: str, base: Path | None) -> Path:
-    """``folder/name`` or, for a DMS checkpoint that omits it, ``base/name``."""
-    marker = "tokenizer_config.json" if name == "tokenizer" else (
-        "scheduler_config.json" if name == "scheduler" else "config.json")
-    for root in (folder, base):
-        if root is not None and (root / name / marker).is_file():
-            return root / name
-    where = f"{folder}" + (f" (nor its base model {base})" if base else "")
-    raise ModelLoadError(
-        f"{where}: missing model component {name!r} (expected {name}/{marker}); an SD-family "
-        f"folder needs {', '.join(COMPONENTS)}"
-    )
-
-
 def _load_vae(path: Path) -> nn.Module:
-    cfg = _read_json(path / "config.json")
+    cfg = read_json(path / "config.json")
     name = cfg.get("_class_name", "AutoencoderKL")
     if name == "PixelUnshuffleVAE":
         return PixelUnshuffleVAE.from_pretrained(path, **safetensors_only(path))
@@ -352,84 +398,77 @@ def safetensors_only(folder: Path) -> dict[str, bool]:
     return {"use_safetensors": True} if any(Path(folder).glob("*.safetensors")) else {}
 
 
-def inspect_model_folder(folder: str | Path) -> tuple[dict[str, Any], dict[str, Path], int, int]:
-    """Check a model folder from its config files only (cheap: no weights are read).
-
-    Returns ``(dms.json content or {}, component paths, latent channels, UNet in_channels)``;
-    raises :class:`ModelLoadError` naming a missing component or a wrong channel count.
-    """
-    folder = Path(folder).expanduser()
-    if not folder.is_dir():
-        raise ModelLoadError(f"{folder}: no such model folder")
-    dms_path = folder / DMS_FILE
-    info = _read_json(dms_path) if dms_path.is_file() else {}
-    base = Path(info["base_model"]).expanduser() if info.get("base_model") else None
-    if base is not None and not base.is_dir():
-        base = None
-    paths = {name: _component_dir(folder, name, base) for name in COMPONENTS}
-    vae_cfg = _read_json(paths["vae"] / "config.json")
-    if vae_cfg.get("_class_name") == "PixelUnshuffleVAE":
-        c = int(vae_cfg.get("in_channels", 3)) * int(vae_cfg.get("factor", 4)) ** 2
-    else:
-        c = int(vae_cfg.get("latent_channels", 4))
-    c_in = int(_read_json(paths["unet"] / "config.json").get("in_channels", -1))
-    if info and c_in != 2 * c:
-        raise ModelLoadError(
-            f"{paths['unet']}: DMS checkpoint UNet has {c_in} input channels, expected "
-            f"{2 * c} (2 x {c} latent channels: cat(z_ref, z_t))"
-        )
-    if not info and c_in not in (c, 2 * c):
-        raise ModelLoadError(
-            f"{paths['unet']}: UNet has {c_in} input channels; an SD-family UNet has {c} "
-            f"(the VAE's latent channels), a DMS UNet {2 * c}"
-        )
-    return info, paths, c, c_in
-
-
 def load_sd(
     folder: str | Path,
     prediction_type: str | None = None,
     widen_mode: Literal["copy_half", "zero_cond"] = "copy_half",
+    unet: str | Path | None = None,
+    widen: bool = True,
+    conventions: str = conv.AUTO,
 ) -> DMSModel:
     """Load an SD-family diffusers folder (widening ``conv_in``) or a DMS checkpoint.
 
     A DMS checkpoint (``dms.json`` present) must hold a UNet with ``2C`` input channels; an SD
-    folder's UNet has ``C`` and is widened with ``widen_mode``. The prediction type comes from the
-    scheduler config (``epsilon`` for SD 1.5 / SD 2 base, ``v_prediction`` for SD 2 768) unless
-    given. VAE and text encoder are returned frozen (eval, ``requires_grad=False``).
+    folder's UNet has ``C`` and is widened with ``widen_mode`` (the start of a fine-tuning;
+    ``widen=False`` refuses it instead). ``unet``: a separate DMS UNet folder (the authors'
+    released weights: ``unet/`` or ``unet/unet/`` inside is found) taken with the folder's
+    other components. The prediction type comes from the scheduler config (``epsilon`` for
+    SD 1.5 / SD 2 base, ``v_prediction`` for SD 2 768) unless given. ``conventions``: ``auto``
+    = what the model records (:func:`dms_ray.generator.conventions.resolve`). VAE and text
+    encoder are returned frozen (eval, ``requires_grad=False``).
     """
     from diffusers import UNet2DConditionModel
     from transformers import CLIPTextModel, CLIPTokenizer
 
     folder = Path(folder).expanduser()
-    info, paths, c, c_in = inspect_model_folder(folder)
+    info, paths, c, c_in = inspect_model_folder(folder, unet)
+    if c_in == c and not widen:
+        raise ModelLoadError(
+            f"{folder}: a plain Stable Diffusion folder (its UNet has {c} input channels, a DMS "
+            f"UNet {2 * c}): give the DMS UNet with --unet PATH (e.g. the authors' released "
+            f"weights), or ask for an untrained widened UNet with --widen")
     is_dms = bool(info)
+    recorded = conv.recorded(info)
     vae = _load_vae(paths["vae"])
-    unet = UNet2DConditionModel.from_pretrained(paths["unet"], torch_dtype=torch.float32,
-                                                **safetensors_only(paths["unet"]))
+    unet_model = UNet2DConditionModel.from_pretrained(paths["unet"], torch_dtype=torch.float32,
+                                                      **safetensors_only(paths["unet"]))
     if c_in == c:
-        widen_conv_in(unet, widen_mode)
+        widen_conv_in(unet_model, widen_mode)
     text_encoder = CLIPTextModel.from_pretrained(paths["text_encoder"],
                                                  **safetensors_only(paths["text_encoder"]))
     tokenizer = CLIPTokenizer.from_pretrained(str(paths["tokenizer"]))
-    sched = _read_json(paths["scheduler"] / "scheduler_config.json")
+    sched = read_json(paths["scheduler"] / "scheduler_config.json")
     keep = {k: v for k, v in info.items() if k not in ("format", "version", "components",
                                                         "saved_at", "latent_channels",
-                                                        "latent_multiple", "prediction_type")}
+                                                        "latent_multiple", "prediction_type",
+                                                        "conventions")}
+    if recorded:
+        keep["conventions"] = recorded
     if not is_dms:
         keep["base_model"] = str(folder.resolve())
+    elif not unet and info.get("base_model"):  # a relative base_model kept as an absolute one
+        base = base_model_dir(info, folder)
+        keep["base_model"] = str(base.resolve()) if base else info["base_model"]
+    if unet:
+        keep["unet"] = str(paths["unet"].resolve())
     pt = prediction_type or (info.get("prediction_type") if is_dms else None)
-    return DMSModel(unet, vae, text_encoder, tokenizer, sched, pt, keep)
+    return DMSModel(unet_model, vae, text_encoder, tokenizer, sched, pt, keep,
+                    conv.resolve(conventions, recorded))
 
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
 
-def load(name_or_path: str | Path = "tiny", prediction_type: str | None = None) -> DMSModel:
-    """``"tiny"`` -> the bundled tiny DMS model; any other value -> :func:`load_sd` of that path."""
+def load(name_or_path: str | Path = "tiny", prediction_type: str | None = None,
+         unet: str | Path | None = None, widen: bool = False,
+         conventions: str = conv.AUTO) -> DMSModel:
+    """``"tiny"`` -> the bundled tiny DMS model; any other value -> :func:`load_sd` of that path
+    (with ``unet``: that DMS UNet over the folder's other components). For sampling: a plain
+    SD folder is refused unless ``widen``."""
     if str(name_or_path) == "tiny":
         path = ASSETS / "tiny"
         if not (path / DMS_FILE).is_file():
             raise ModelLoadError(f"{path}: the bundled tiny model is missing")
-        return load_sd(path, prediction_type)
-    return load_sd(name_or_path, prediction_type)
+        return load_sd(path, prediction_type, unet=unet, widen=widen, conventions=conventions)
+    return load_sd(name_or_path, prediction_type, unet=unet, widen=widen,
+                   conventions=conventions)

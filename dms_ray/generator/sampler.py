@@ -2,8 +2,16 @@
 
 A view (``dms_ray.views.ViewSpec``) is generated from its source image (left or right) with its
 direction prompt; for ``rescale`` X != 1 the source is resized by X, sampled at that size and the
-result resized back (the paper's centre view is X = 2, Sec. 3.2). Inputs are padded (edge
-replicate) to the model's ``latent_multiple`` and cropped back exactly.
+result resized back (the paper's centre view is X = 2, Sec. 3.2). How images are padded, resized
+and turned into uint8 follows the model's conventions (:mod:`dms_ray.generator.conventions`):
+
+- ``authors`` (Magicboomliu/DMS, ``pipeline/*/inference/Simple_UNet_UpscaleX.py``): zeros at
+  the bottom / right up to ``pad_to`` (the dataset's fixed size) or the next latent multiple;
+  the padded image in [-1, 1] is resized by X (bilinear, ``align_corners=False``), sampled,
+  decoded, taken to [0, 1], resized back to the padded size (OpenCV linear), cropped and
+  floored to uint8;
+- ``dms-ray``: the uint8 source resized by X (linear up, area down), edge-replicated to the
+  latent multiple, cropped after decoding, resized back (area / linear) and rounded.
 
 Determinism: every item (sample, view) draws its initial noise and every DDPM noise from its own
 ``torch.Generator`` seeded by a stable hash of ``(sample_id, view name, seed)``, so an image does
@@ -25,8 +33,10 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from dms_ray.data.padding import pad_to_multiple
+from dms_ray.generator import conventions as conv
 from dms_ray.generator.fast import SamplerOptions, compiled, prepare_module, torch_dtype
 from dms_ray.generator.model import DMSModel
 from dms_ray.generator.schedulers import SCHEDULER_KINDS
@@ -75,12 +85,59 @@ def scaled_size(hw: tuple[int, int], rescale: float) -> tuple[int, int]:
 
 
 @dataclass(frozen=True)
+class _Restore:
+    """How an ``authors`` item goes back from the sampled image to the input's size."""
+
+    crop_hw: tuple[int, int]  # the rescaled padded image (before any padding to the VAE factor)
+    back_hw: tuple[int, int] | None  # the padded size to resize back to (None: X = 1)
+
+
+@dataclass(frozen=True)
 class _Item:
     sample: int  # index into the batch of samples
     view: ViewSpec
-    source: np.ndarray  # uint8 (h, w, 3), already rescaled by view.rescale
+    # uint8 (h, w, 3) already rescaled by view.rescale (dms-ray: padded in _sample_chunk), or
+    # float32 (h', w', 3) in [-1, 1] already padded and rescaled (authors)
+    source: np.ndarray
     out_hw: tuple[int, int]  # the input resolution to return
     seed: int
+    restore: _Restore | None = None  # authors' items only
+
+
+def authors_source(src: np.ndarray, rescale: float, pad_hw: tuple[int, int], vae_factor: int
+                   ) -> tuple[np.ndarray, _Restore]:
+    """The authors' input (Magicboomliu/DMS, ``Simple_UNet_UpscaleX.__call__``): zero padding
+    at the bottom / right to ``pad_hw`` (their ``_image_pad``), /255 then (x - 0.5) x 2 in
+    float32, resized by X with bilinear ``align_corners=False`` (for X < 1, where they have no
+    code, antialiased), then zeros to a multiple of the VAE factor if X left it off one.
+    Returns float32 ``(h', w', 3)`` in [-1, 1] and how to undo it."""
+    h, w = src.shape[:2]
+    ph, pw = pad_hw
+    padded = np.zeros((ph, pw, 3), np.uint8)
+    padded[:h, :w] = src
+    x = torch.from_numpy((padded.transpose(2, 0, 1) / 255.0).astype(np.float32))[None]
+    x = (x - 0.5) * 2.0  # [1, 3, ph, pw]
+    back = None
+    if rescale != 1.0:
+        x = F.interpolate(x, scale_factor=rescale, mode="bilinear", align_corners=False,
+                          antialias=rescale < 1.0)
+        back = (ph, pw)
+    hs, ws = int(x.shape[-2]), int(x.shape[-1])
+    fh, fw = -hs % vae_factor, -ws % vae_factor
+    if fh or fw:
+        x = F.pad(x, (0, fw, 0, fh))  # zeros, as the padding before
+    return x[0].permute(1, 2, 0).numpy(), _Restore((hs, ws), back)
+
+
+def authors_uint8(img: np.ndarray, restore: _Restore, out_hw: tuple[int, int]) -> np.ndarray:
+    """float (h', w', 3) in [-1, 1] -> uint8 (H, W, 3) the authors' way: crop the VAE-factor
+    padding, clip to [-1, 1], (x + 1) / 2, ``cv2.resize`` (linear) back to the padded size when
+    rescaled, crop to the input, clip to [0, 1], x 255, truncate (``astype(np.uint8)``)."""
+    hs, ws = restore.crop_hw
+    x = ((np.clip(img[:hs, :ws], -1.0, 1.0) + 1.0) / 2.0).astype(np.float32)
+    if restore.back_hw is not None:
+        x = cv2.resize(x, (restore.back_hw[1], restore.back_hw[0]))  # INTER_LINEAR
+    return conv.floor_uint8(x[: out_hw[0], : out_hw[1]])
 
 
 @dataclass(frozen=True)
@@ -103,10 +160,15 @@ class DMSGenerator:
 
     def __init__(self, model: DMSModel, max_batch: int = 16,
                  dtype: torch.dtype | None = None,
-                 options: SamplerOptions | None = None) -> None:
+                 options: SamplerOptions | None = None,
+                 conventions: conv.Conventions | str | None = None,
+                 pad_to: Sequence[int] | None = None) -> None:
         if max_batch < 1:
             raise ValueError("max_batch must be >= 1")
         self.model = model
+        if conventions is not None:  # the prompts follow them too: set on the model
+            model.conventions = conventions
+        self.pad_to = conv.check_pad_to(pad_to)
         self.max_batch = max_batch
         self.options = opts = options or SamplerOptions()
         if opts.reduced_precision:
@@ -121,6 +183,11 @@ class DMSGenerator:
             prepare_module(model.unet, opts)
             prepare_module(model.vae, opts)
         self._compiled = compiled(model.unet, opts) if opts.compile else None
+
+    @property
+    def conventions(self) -> conv.Conventions:
+        """The model's conventions (:mod:`dms_ray.generator.conventions`)."""
+        return self.model.conventions
 
     @property
     def unet(self) -> torch.nn.Module:
@@ -160,20 +227,30 @@ class DMSGenerator:
         # 2. real views are copies; generated views become work items (source resized by X)
         results: list[dict[str, np.ndarray]] = [{} for _ in pairs]
         items: list[_Item] = []
+        authors = self.conventions.rescale == "pad_then_bilinear"
+        m, f = self.model.latent_multiple, self.model.vae_factor
         for i, p in enumerate(pairs):
             hw = p.left.shape[:2]
+            pad_hw = conv.padded_size(hw, self.pad_to, m, f) if authors else None
             for v in views:
                 src = p.left if v.source == "left" else p.right
                 if not v.is_generated:
                     results[i][v.name] = src.copy()
                     continue
-                src_x = resize_uint8(src, scaled_size(hw, v.rescale))
-                items.append(_Item(i, v, src_x, hw, item_seed(p.sample_id, v.name, seed)))
+                s_id = item_seed(p.sample_id, v.name, seed)
+                if pad_hw is not None:
+                    src_x, restore = authors_source(src, v.rescale, pad_hw, f)
+                    items.append(_Item(i, v, src_x, hw, s_id, restore))
+                else:
+                    src_x = resize_uint8(src, scaled_size(hw, v.rescale))
+                    items.append(_Item(i, v, src_x, hw, s_id))
 
-        # 3. group by shape, so views of one shape share UNet batches across samples
-        groups: dict[tuple[int, int], list[_Item]] = {}
+        # 3. group by shape (and by prompt length: unpadded prompts may differ, conventions.py),
+        # so views of one shape share UNet batches across samples
+        groups: dict[tuple[int, ...], list[_Item]] = {}
+        lengths = {p: len(self.model.prompt_ids(p)) for p in {it.view.prompt for it in items}}
         for it in items:
-            groups.setdefault(it.source.shape[:2], []).append(it)
+            groups.setdefault((*it.source.shape[:2], lengths[it.view.prompt]), []).append(it)
 
         # 4. denoise each chunk, then crop, resize back and convert to uint8
         net = unet if unet is not None else self.unet
@@ -182,7 +259,9 @@ class DMSGenerator:
                 chunk = group[k:k + self.max_batch]
                 images = self._sample_chunk(chunk, steps, scheduler, net)  # float32 [-1, 1]
                 for it, img in zip(chunk, images, strict=True):
-                    results[it.sample][it.view.name] = _to_uint8(img, it.out_hw)
+                    results[it.sample][it.view.name] = (
+                        _to_uint8(img, it.out_hw) if it.restore is None
+                        else authors_uint8(img, it.restore, it.out_hw))
         return results
 
     # ------------------------------------------------------------------------------------
@@ -194,12 +273,20 @@ class DMSGenerator:
         m = model.latent_multiple
         # 4a. encode the (padded) sources
         src = torch.from_numpy(np.stack([it.source for it in chunk], 0))  # [N, h, w, 3]
-        src = src.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # [N, 3, h, w]
-        src, pad = pad_to_multiple(src, m)  # [N, 3, H', W'], replicated bottom / right
-        h, w = pad.height, pad.width
+        if src.dtype == torch.uint8:  # dms-ray: edge-replicate to the latent multiple here
+            src = src.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # [N, 3, h, w]
+            src, pad = pad_to_multiple(src, m)  # [N, 3, H', W'], replicated bottom / right
+            h, w = pad.height, pad.width
+        else:  # authors: already padded and in [-1, 1] (authors_source); cropped afterwards
+            src = src.permute(0, 3, 1, 2).contiguous()
+            h, w = src.shape[-2:]
         compute = self._compute_dtype(unet)
         z_ref = self.encode(src.to(device)).to(compute)  # [N, C, H'/f, W'/f]
-        emb = model.prompt_embeds([it.view.prompt for it in chunk]).to(compute)  # [N, L, D]
+        emb, mask = model.prompt_condition([it.view.prompt for it in chunk])  # [N, L, D]
+        emb = emb.to(compute)
+        cond: dict[str, Any] = {"encoder_hidden_states": emb}
+        if mask is not None:  # unpadded prompts of different lengths (conventions.py)
+            cond["encoder_attention_mask"] = mask.to(device)
 
         # 4b. per-item generators -> initial noise independent of the batch
         gens = [torch.Generator("cpu").manual_seed(it.seed) for it in chunk]
@@ -219,7 +306,7 @@ class DMSGenerator:
             if channels_last:
                 x_in = x_in.contiguous(memory_format=torch.channels_last)
             t_batch = torch.full((len(chunk),), int(t), device=device, dtype=torch.long)
-            pred = unet(x_in, t_batch, encoder_hidden_states=emb).sample
+            pred = unet(x_in, t_batch, **cond).sample
             step_kwargs: dict[str, Any] = {}
             if kind == "ddpm":
                 step_kwargs["generator"] = gens  # randn_tensor takes one generator per item
@@ -227,7 +314,7 @@ class DMSGenerator:
             latents = latents.to(self.state_dtype)  # the UNet's output is back in fp32 above
         unet.train(was_training)
 
-        # 4d. decode and crop the padding away exactly
+        # 4d. decode and crop the padding away exactly (authors: after, in authors_uint8)
         out = self.decode(latents.float())[:, :, :h, :w].float().clamp(-1, 1)  # [N, 3, h, w]
         return [x.permute(1, 2, 0).cpu().numpy() for x in out]
 
@@ -284,16 +371,20 @@ def _to_uint8(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 
 def load_generator(model: str = "tiny", device: str | None = None, max_batch: int = 16,
-                   options: SamplerOptions | None = None) -> DMSGenerator:
-    """A :class:`DMSGenerator` over a loaded model: ``"tiny"`` (bundled) or a DMS folder;
-    ``device`` ``None`` = CUDA when there is one, else CPU."""
+                   options: SamplerOptions | None = None, unet: str | None = None,
+                   conventions: str = "auto", pad_to: Sequence[int] | None = None
+                   ) -> DMSGenerator:
+    """A :class:`DMSGenerator` over a loaded model: ``"tiny"`` (bundled), a DMS folder, or a
+    Stable Diffusion folder with a DMS ``unet`` folder (the authors' released weights);
+    ``conventions`` ``auto`` = the model's (module docstring); ``pad_to`` the authors' fixed
+    padded size ([384, 1248] for KITTI); ``device`` ``None`` = CUDA when there is one, else CPU."""
     from dms_ray.generator.model import load
 
-    m = load(model)
+    m = load(model, unet=unet, conventions=conventions)
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     if dev != "cpu":
         m.to(dev)
-    return DMSGenerator(m, max_batch=max_batch, options=options)
+    return DMSGenerator(m, max_batch=max_batch, options=options, pad_to=pad_to)
 
 
 def generate_views(generator: DMSGenerator, pairs: Sequence[tuple[Any, Any]],

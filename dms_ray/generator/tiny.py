@@ -40,8 +40,13 @@ def _bytes_to_unicode() -> dict[int, str]:
     return dict(zip(keep, (chr(c) for c in chars), strict=True))
 
 
-def byte_level_clip_tokenizer(folder: str | Path | None = None, max_length: int = 16) -> Any:
-    """A CLIP tokenizer over bytes only (514 entries, empty merges), saved in ``folder``."""
+def byte_level_clip_tokenizer(folder: str | Path | None = None, max_length: int = 16,
+                              words: tuple[str, ...] = ()) -> Any:
+    """A CLIP tokenizer over bytes only (514 entries, empty merges), saved in ``folder``.
+
+    ``words``: lower-case words that become one token each, as in CLIP's own vocabulary (BPE
+    merges of their letters, the new entries after the 514): ``("to", "left", "right")`` makes
+    "to right" BOS, ``to</w>``, ``right</w>``, EOS as with Stable Diffusion's tokenizer."""
     from transformers import CLIPTokenizer
 
     symbols = list(_bytes_to_unicode().values())
@@ -49,11 +54,18 @@ def byte_level_clip_tokenizer(folder: str | Path | None = None, max_length: int 
     vocab.update({s + "</w>": i + 256 for i, s in enumerate(symbols)})
     vocab["<|startoftext|>"] = 512
     vocab["<|endoftext|>"] = 513
+    merges: list[str] = []
+    for word in words:
+        parts = [*word[:-1], word[-1] + "</w>"]
+        while len(parts) > 1:  # merge left to right: "r i", "ri g", "rig h", "righ t</w>"
+            merges.append(f"{parts[0]} {parts[1]}")
+            parts = [parts[0] + parts[1], *parts[2:]]
+            vocab.setdefault(parts[0], len(vocab))
     with tempfile.TemporaryDirectory() as tmp:
         vocab_path = Path(tmp) / "vocab.json"
         merges_path = Path(tmp) / "merges.txt"
         vocab_path.write_text(json.dumps(vocab))
-        merges_path.write_text("#version: 0.2\n")
+        merges_path.write_text("#version: 0.2\n" + "".join(m + "\n" for m in dict.fromkeys(merges)))
         # transformers 5: CLIPTokenizer is the fast class; vocab_file=/merges_file= keywords are
         # silently ignored, so the paths go positionally.
         tok = CLIPTokenizer(str(vocab_path), str(merges_path), model_max_length=max_length,
@@ -131,5 +143,6 @@ def build_tiny(
     tokenizer = byte_level_clip_tokenizer()
     sched = tiny_scheduler_config()
     sched["prediction_type"] = prediction_type
-    info = {"preset": "tiny", "seed": seed}
+    # the tiny preset keeps the conventions the bundled model was trained with (padded prompts)
+    info = {"preset": "tiny", "seed": seed, "conventions": "dms-ray"}
     return DMSModel(unet, vae, text_encoder, tokenizer, sched, prediction_type, info)

@@ -189,7 +189,12 @@ def dms_loss(model: DMSModel, unet: nn.Module, scheduler: Any, batch: dict[str, 
     z_l = model.encode(left.to(device))  # [B, C, h, w]
     z_r = model.encode(right.to(device))  # [B, C, h, w]
     ref, tgt, prompts = both_directions(z_l.float(), z_r.float())  # [2B, C, h, w]
-    emb = model.prompt_embeds(prompts)  # [2B, L, D]
+    # tokenised as the sampler does (the model's conventions: the authors' unpadded prompts
+    # unless the model records otherwise); a mask only for prompts of different lengths
+    emb, mask = model.prompt_condition(prompts)  # [2B, L, D]
+    cond: dict[str, Any] = {"encoder_hidden_states": emb}
+    if mask is not None:
+        cond["encoder_attention_mask"] = mask
     n = tgt.shape[0]
     gen_device = generator.device if generator is not None else torch.device("cpu")
     t = torch.randint(0, scheduler.config.num_train_timesteps, (n,), generator=generator,
@@ -198,7 +203,7 @@ def dms_loss(model: DMSModel, unet: nn.Module, scheduler: Any, batch: dict[str, 
     noisy = scheduler.add_noise(tgt, noise, t)  # [2B, C, h, w]
     target = diffusion_target(scheduler, tgt, noise, t, model.prediction_type)
     with autocast(mixed_precision, device):
-        pred = unet(torch.cat([ref, noisy], 1), t, encoder_hidden_states=emb).sample
+        pred = unet(torch.cat([ref, noisy], 1), t, **cond).sample
     return F.mse_loss(pred.float(), target.float())
 
 
