@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -188,10 +189,32 @@ def existing_views(views_dir: Path) -> dict[tuple[str, str], str]:
     return {pair: keys[0] for pair, keys in views_on_disk(views_dir).items()}
 
 
-def work_units(sample_ids: list[str], batch_size: int) -> list[list[str]]:
-    """The samples to do in units of ``batch_size``: each unit is one Ray block, one actor call
-    and one Parquet part, so every actor gets work and a failure re-runs one unit only."""
-    return [sample_ids[i:i + batch_size] for i in range(0, len(sample_ids), batch_size)]
+def work_units(sample_ids: list[str], batch_size: int,
+               pixels: Mapping[str, int] | None = None) -> list[list[str]]:
+    """The samples to do in units: each unit is one Ray block, one actor call and one Parquet
+    part, so every actor gets work and a failure re-runs one unit only.
+
+    Without ``pixels``: ``batch_size`` samples per unit, in input order. With ``pixels``
+    (``H x W`` per sample, from the shard rows), units are sized by cost: at most
+    ``batch_size`` samples and at most ``batch_size`` times the median sample's pixels (a
+    sample larger than that is a unit of its own), and the units are handed out largest
+    first, so a large sample does not start last and leave the other actors idle behind it.
+    """
+    if not pixels:
+        return [sample_ids[i:i + batch_size] for i in range(0, len(sample_ids), batch_size)]
+    sizes = sorted(pixels[s] for s in sample_ids) or [1]
+    budget = batch_size * max(1, sizes[len(sizes) // 2])
+    units: list[list[str]] = []
+    cost: list[int] = []
+    for sid in sample_ids:
+        p = pixels[sid]
+        if not units or len(units[-1]) >= batch_size or cost[-1] + p > budget:
+            units.append([])
+            cost.append(0)
+        units[-1].append(sid)
+        cost[-1] += p
+    order = sorted(range(len(units)), key=lambda i: -cost[i])  # stable: ties keep input order
+    return [units[i] for i in order]
 
 
 @dataclass
