@@ -25,7 +25,6 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import cv2
@@ -81,15 +80,27 @@ class PromptStandIn(nn.Module):
         return (self.layer(self.embed(ids) + self.pos[: ids.shape[1]]),)
 
 
+class Encoding(dict):
+    """What a transformers tokenizer returns, as far as DMSModel reads it: ``["input_ids"]``
+    (lists of ids) and ``.input_ids`` (a tensor)."""
+
+    @property
+    def input_ids(self) -> torch.Tensor:
+        return torch.tensor(self["input_ids"], dtype=torch.long)
+
+
 class ByteTokenizer:
-    """Bytes -> ids padded to 77 (the ``tokenizer(...).input_ids`` call DMSModel makes)."""
+    """Bytes -> ids with BOS / EOS, padded to 77 unless ``padding="do_not_pad"`` (the
+    tokenizer calls DMSModel makes under either convention)."""
 
     model_max_length = TEXT_LENGTH
 
-    def __call__(self, texts: list[str], max_length: int = TEXT_LENGTH, **_: Any) -> Any:
+    def __call__(self, texts: list[str], max_length: int = TEXT_LENGTH,
+                 padding: str = "max_length", **_: Any) -> Encoding:
         rows = [[256, *list(t.encode())[: max_length - 2], 257] for t in texts]
-        rows = [r + [257] * (max_length - len(r)) for r in rows]
-        return SimpleNamespace(input_ids=torch.tensor(rows, dtype=torch.long))
+        if padding != "do_not_pad":
+            rows = [r + [257] * (max_length - len(r)) for r in rows]
+        return Encoding(input_ids=rows)
 
 
 def build_model(smoke: bool, seed: int = 0) -> DMSModel:

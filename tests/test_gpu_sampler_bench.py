@@ -63,7 +63,10 @@ def test_smoke_mode_runs_without_ray_mlflow_or_transformers(fresh_bench, tmp_pat
     assert set(lines) == {"fp32 reference", "bf16 + SDPA", "+ tiled VAE (no compile)"}
     assert "ll inf dB" in lines["fp32 reference"]  # the reference against itself
     bf16_db = [float(p.split()[1]) for p in lines["bf16 + SDPA"].split("fp32: ")[1].split(", ")]
-    assert all(30 < d < 200 for d in bf16_db), lines["bf16 + SDPA"]
+    # a random-weight smoke UNet: with the authors' unpadded prompts (4 keys in the
+    # cross-attention) bf16 rounding weighs more; measured 27.6-44.5 dB here (over 30 dB with
+    # 77 padded keys).
+    assert all(25 < d < 200 for d in bf16_db), lines["bf16 + SDPA"]
     text = page.read_text()  # written to the page given, never to docs/ from a test
     assert "<!-- gpu_sampler:start -->" in text and "CPU smoke run" in text
     assert "no GPU has been available" in text and "| + compile |" not in text
