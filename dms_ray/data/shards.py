@@ -88,7 +88,16 @@ def stereo_schema(extra_views: Iterable[str] = ()) -> pa.Schema:
 
 
 def part_files(directory: str | Path) -> list[Path]:
-    """Parquet parts of a shard folder (or a single ``.parquet`` file), sorted."""
+    """Parquet parts of a shard folder (or a single ``.parquet`` file), sorted. A URI
+    (``s3://…``, :mod:`dms_ray.data.storage`) is listed on its object store: its parts are URIs."""
+    from dms_ray.data import storage
+
+    if storage.is_uri(directory):
+        if str(directory).endswith(".parquet") and storage.is_file(directory):
+            return [storage.location(directory)]
+        if not storage.is_dir(directory):
+            raise ShardError(f"{directory}: no such shard folder")
+        return storage.list_files(directory, ".parquet")
     path = Path(directory)
     if path.is_file() and path.suffix == ".parquet":
         return [path]
@@ -202,6 +211,12 @@ class ShardWriter:
             self.close()
 
 
+def _read_part(file: str | Path, columns: list[str] | None) -> pa.Table:
+    from dms_ray.data import storage
+
+    return storage.read_parquet(file, columns=columns)
+
+
 def read_table(directory: str | Path, columns: list[str] | None = None) -> pa.Table:
     files = part_files(directory)
     if not files:
@@ -209,7 +224,7 @@ def read_table(directory: str | Path, columns: list[str] | None = None) -> pa.Ta
     tables = []
     for f in files:
         try:
-            tables.append(pq.read_table(f, columns=columns))
+            tables.append(_read_part(f, columns))
         except Exception as exc:  # pyarrow raises several types for a corrupt file
             raise ShardError(f"{f}: unreadable Parquet file: {exc}") from exc
     return pa.concat_tables(tables, promote_options="default")
@@ -218,7 +233,7 @@ def read_table(directory: str | Path, columns: list[str] | None = None) -> pa.Ta
 def iter_rows(directory: str | Path, columns: list[str] | None = None) -> Iterator[dict[str, Any]]:
     for f in part_files(directory):
         try:
-            table = pq.read_table(f, columns=columns)
+            table = _read_part(f, columns)
         except Exception as exc:
             raise ShardError(f"{f}: unreadable Parquet file: {exc}") from exc
         yield from table.to_pylist()

@@ -17,6 +17,10 @@ The plan is built on the driver and executed by Ray:
 6. the driver streams the status rows (progress bar), then counts what is on disk (duplicates
    removed first), writes ``OUTPUT/errors`` and ``OUTPUT/summary.json`` — also when the
    pipeline itself failed — and logs params, counts and pictures to MLflow.
+
+``--input`` (shards) and ``--output`` may be URIs (``s3://bucket/views``): every read, write and
+listing goes through :mod:`dms_ray.data.storage`; on an object store each file is one PUT under
+its content name and resume and the count come from listing (docs/SCALING.md, "Object storage").
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ import logging
 import math
 import os
 import shutil
+import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -34,7 +40,9 @@ from typing import Any
 import ray
 
 from dms_ray.config import dump_yaml
-from dms_ray.data.shards import atomic_write_bytes, remove_stale_temp_files
+from dms_ray.data import storage
+from dms_ray.data.shards import ShardError, remove_stale_temp_files
+from dms_ray.data.storage import Location
 from dms_ray.distributed.cluster import (
     ResourceError,
     describe_nodes,
@@ -62,6 +70,7 @@ from dms_ray.generate.plan import (
     view_keys,
     work_units,
 )
+from dms_ray.generate.progress import Progress
 from dms_ray.generate.stages import PrepareUnits, ViewWriter, unit_rows
 
 log = logging.getLogger(__name__)
@@ -165,7 +174,7 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
         return _generate(cfg, output, progress)
 
 
-def _generate(cfg: GenerateConfig, output: Path, progress: bool) -> Summary:
+def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
     # 1. clean what killed runs left (the lease is held: no live job is writing here)
     quarantined = _prepare_output(cfg, output)
     if not ray.is_initialized():
@@ -200,12 +209,16 @@ def _generate(cfg: GenerateConfig, output: Path, progress: bool) -> Summary:
     return summary
 
 
-def _absolute_output(cfg: GenerateConfig) -> tuple[GenerateConfig, Path]:
-    """The config with an absolute output folder (``--input`` and ``--output`` given)."""
+def _absolute_output(cfg: GenerateConfig) -> tuple[GenerateConfig, Location]:
+    """The config with an absolute output folder, or a URI as given (``--input`` and
+    ``--output`` given)."""
     if not cfg.input:
         raise ValueError("--input is required")
     if not cfg.output:
         raise ValueError("--output is required")
+    if storage.is_uri(cfg.output):
+        output = storage.location(cfg.output)
+        return dataclasses.replace(cfg, output=str(output)), output
     output = Path(cfg.output).resolve()
     return dataclasses.replace(cfg, output=str(output)), output
 
@@ -214,10 +227,19 @@ class OutputFolderError(ValueError):
     """The output folder cannot be used as asked (e.g. ``--overwrite`` through a link)."""
 
 
-def _prepare_output(cfg: GenerateConfig, output: Path) -> list[dict[str, str]]:
+def _prepare_output(cfg: GenerateConfig, output: Location) -> list[dict[str, str]]:
     """Clear the output for ``--overwrite`` (never through a symbolic link), remove dms-ray's
-    temporary files of killed runs and quarantine foreign or corrupt view parts; the error rows
-    of what was quarantined. Called holding the lease."""
+    temporary files of killed runs (an object store has none: one PUT per object) and
+    quarantine foreign or corrupt view parts; the error rows of what was quarantined. Called
+    holding the lease."""
+    if storage.is_uri(output):
+        if cfg.overwrite:
+            for sub in ("views", "png", "pictures", "errors"):
+                storage.delete_tree(storage.join(output, sub))
+        quarantined = quarantine_foreign_parts(storage.join(output, "views"))
+        for row in quarantined:
+            log.warning("%s", row["message"])
+        return quarantined
     if cfg.overwrite:
         for sub in ("views", "png", "pictures", "errors"):
             target = output / sub
@@ -238,14 +260,17 @@ def _prepare_output(cfg: GenerateConfig, output: Path) -> list[dict[str, str]]:
     return quarantined
 
 
-def _list_input(cfg: GenerateConfig, output: Path
+def _list_input(cfg: GenerateConfig, output: Location
                 ) -> tuple[list[str], dict[str, Any], Any, list[dict[str, str]]]:
     """(sample ids, each id's source, the loader of a dataset layout's references or None, error
     rows of unreadable shard files)."""
-    in_path = Path(cfg.input)
+    in_path = storage.location(cfg.input)
     dataset = detect_dataset(cfg.input) if cfg.dataset == "auto" else cfg.dataset
+    if storage.is_uri(in_path) and dataset not in ("shards", "sample"):
+        raise ShardError(f"{cfg.input}: --dataset {dataset} reads local (or shared) folders; a "
+                         f"URI input must hold stereo shards (jobs/make_shards.py)")
     if dataset == "sample":
-        in_path = bundled_sample_shards(cfg.input, output / "input")
+        in_path = bundled_sample_shards(cfg.input, storage.join(output, "input"))
     list_errors: list[dict[str, str]] = []
     loader = None
     if dataset in ("shards", "sample"):
@@ -262,11 +287,12 @@ def _list_input(cfg: GenerateConfig, output: Path
     return ids, sources, loader, list_errors
 
 
-def _plan(cfg: GenerateConfig, output: Path, ids: list[str], list_errors: list[dict[str, str]]
+def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
+          list_errors: list[dict[str, str]]
           ) -> tuple[Plan, str, dict[str, str], dict[tuple[str, str], str]]:
     """(the plan of what is missing, the generator id, each view's params key, the views on
     disk before this run); writes ``manifest.json`` and ``config.yaml``."""
-    views_dir = output / "views"
+    views_dir = storage.join(output, "views")
     gen_id = generator_id(cfg.model, cfg.unet)
     conventions = run_conventions(cfg)
     keys = view_keys(cfg, gen_id, conventions)
@@ -280,8 +306,9 @@ def _plan(cfg: GenerateConfig, output: Path, ids: list[str], list_errors: list[d
                 "conventions": conventions.describe(cfg.pad_to),
                 "views": {n: s.position for n, s in cfg.specs.items()},
                 "steps": cfg.steps, "scheduler": cfg.scheduler, "seed": cfg.seed, "params_keys": keys}
-    atomic_write_bytes(output / "manifest.json", json.dumps(manifest, indent=2).encode())
-    dump_yaml(cfg, output / "config.yaml")
+    storage.write_bytes(storage.join(output, "manifest.json"),
+                        json.dumps(manifest, indent=2).encode())
+    storage.write_bytes(storage.join(output, "config.yaml"), dump_yaml(cfg).encode())
     return plan, gen_id, keys, before
 
 
@@ -291,11 +318,14 @@ def _run_pipeline(cfg: GenerateConfig, plan: Plan, units: list[list[str]], sourc
     """Build the Ray Data plan (one block per work unit: decode tasks, then the actor pool),
     run it and stream the status rows back: (status by sample, why the pipeline stopped early
     or "", stage seconds)."""
-    from tqdm import tqdm
-
     n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model, cfg.unet))
     threads = actor_threads(cfg, res, pinned_threads())
     log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
+    if not sys.stderr.isatty():  # ray job logs, CI, a file: the job's one line per interval
+        ray.data.DataContext.get_current().enable_progress_bars = False
+        log.info("the actors are starting; Ray logs an 'E ... core_worker.cc' line saying their "
+                 "constructor arguments are in the object store: a notice, not an error (the "
+                 "job holds those arguments until it ends)")
     picture_ids = frozenset(list(plan.todo)[: cfg.pictures])
     # each block carries its own unit's ids, views and sources: a task gets nothing else
     ds = ray.data.from_items(unit_rows(units, plan.todo, sources), override_num_blocks=len(units))
@@ -315,7 +345,7 @@ def _run_pipeline(cfg: GenerateConfig, plan: Plan, units: list[list[str]], sourc
     # run, streaming status rows back to the driver (a unit run twice reports twice)
     status: dict[str, dict[str, Any]] = {}
     aborted = ""
-    bar = tqdm(total=len(plan.todo), desc="generate", unit="sample", disable=not progress)
+    bar = Progress(len(plan.todo), "generate", enabled=progress)
     started = time.time()
     stages = {"plan_s": time.perf_counter() - t0}
     try:
@@ -332,13 +362,13 @@ def _run_pipeline(cfg: GenerateConfig, plan: Plan, units: list[list[str]], sourc
     return status, aborted, stages
 
 
-def account(output: Path, plan: Plan, keys: dict[str, str], before: dict[tuple[str, str], str],
+def account(output: Location, plan: Plan, keys: dict[str, str], before: dict[tuple[str, str], str],
             status: dict[str, dict[str, Any]], n_inputs: int, aborted: str
             ) -> tuple[Summary, list[dict[str, str]]]:
     """Summary and error rows counted from ``OUTPUT/views`` after the run (duplicates removed
     first): a sample is written when every view asked for it is on disk with this run's
     parameters; any other sample to do is failed, with its actor's message or "no output"."""
-    views_dir = output / "views"
+    views_dir = storage.join(output, "views")
     errors = list(plan.errors) + quarantine_foreign_parts(views_dir)  # appeared during the run
     dupes = remove_duplicate_views(views_dir, keys)
     if dupes:
@@ -367,17 +397,39 @@ def account(output: Path, plan: Plan, keys: dict[str, str], before: dict[tuple[s
     return summary, errors
 
 
-def track(cfg: GenerateConfig, summary: Summary, output: Path) -> None:
+def track(cfg: GenerateConfig, summary: Summary, output: Location) -> None:
     """Params, counts, pictures and the summary files in one MLflow run, FAILED when the
     pipeline stopped early. A tracking failure is a warning (with its reason): the views on disk
-    are the job's result and stay."""
+    are the job's result and stay. An object-store output's files are copied to a temporary
+    folder first (MLflow logs local files)."""
+    if storage.is_uri(output):
+        with tempfile.TemporaryDirectory(prefix="dms-track-") as tmp:
+            local = Path(tmp)
+            names = ["summary.json", "manifest.json", "config.yaml", "errors/errors.csv"]
+            names += [f"pictures/{storage.name(f)}"
+                      for f in storage.list_files(storage.join(output, "pictures"), ".png")[:16]]
+            try:
+                for n in names:
+                    if storage.is_file(storage.join(output, n)):
+                        (local / n).parent.mkdir(parents=True, exist_ok=True)
+                        (local / n).write_bytes(storage.read_bytes(storage.join(output, n)))
+            except OSError as exc:  # tracking must never lose the generated views
+                log.warning("MLflow logging: reading %s failed (%s); the views are complete",
+                            output, exc)
+                return
+            _track(cfg, summary, local, storage.name(output))
+        return
+    _track(cfg, summary, output, output.name)
+
+
+def _track(cfg: GenerateConfig, summary: Summary, output: Path, name: str) -> None:
     import mlflow
 
     from dms_ray import tracking
 
     t = cfg.tracking
     try:
-        with tracking.start_run(t.experiment, t.run_name or output.name, t.tracking_uri, params=cfg):
+        with tracking.start_run(t.experiment, t.run_name or name, t.tracking_uri, params=cfg):
             tracking.log_metrics({"inputs": summary.inputs, "written": summary.written,
                                   "skipped": summary.skipped, "failed": summary.failed,
                                   "views": summary.views, "views_per_s": summary.views_per_s,

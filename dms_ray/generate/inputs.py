@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pyarrow.parquet as pq
-
+from dms_ray.data import storage
 from dms_ray.data.sample_ids import SampleIdError, check_sample_id
 from dms_ray.data.shards import ShardError, part_files
 
@@ -19,9 +18,18 @@ LAYOUT_NAMES = "kitti2012, kitti2015, kitti_raw, flyingthings3d, sintel, middleb
 
 def detect_dataset(input_path: str) -> str:
     """``auto``: Parquet files -> shards; a bundled sample name -> sample; ``left/`` + ``right/``
-    folders -> the generic layout. Anything else needs ``--dataset``."""
+    folders -> the generic layout. Anything else needs ``--dataset``. A URI (``s3://…``) must
+    hold Parquet shards: dataset layouts are read from local (or shared) folders only."""
     from dms_ray.data.sample import SAMPLE_DATASETS
 
+    if storage.is_uri(input_path):
+        try:
+            if part_files(input_path):
+                return "shards"
+        except ShardError:
+            raise FileNotFoundError(f"{input_path}: input not found") from None
+        raise ValueError(f"{input_path}: no Parquet shards (a URI input must hold stereo shards; "
+                         f"dataset layouts are read from local or shared folders)")
     path = Path(input_path)
     if path.is_file() and path.suffix == ".parquet" or path.is_dir() and part_files(path):
         return "shards"
@@ -36,7 +44,8 @@ def detect_dataset(input_path: str) -> str:
                      f"with --dataset ({LAYOUT_NAMES})")
 
 
-def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[str, str]]]:
+def list_shard_input(path: storage.Location
+                     ) -> tuple[dict[str, str], list[str], list[dict[str, str]]]:
     """Each sample's shard file (sample_id -> path), the sample ids in file order, and one error
     row per unreadable file, per unusable id (``dms_ray.data.sample_ids``) and per repeated
     copy of an id (naming both files; the first copy is the one generated)."""
@@ -46,7 +55,7 @@ def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[s
     files = part_files(path)
     for f in files:
         try:
-            found = pq.read_table(f, columns=["sample_id"]).column("sample_id").to_pylist()
+            found = storage.read_parquet(f, columns=["sample_id"]).column("sample_id").to_pylist()
         except Exception as exc:  # pyarrow raises several types for a corrupt file
             errors.append({"sample_id": str(f), "stage": "read",
                            "message": f"{f}: unreadable Parquet shard: {exc}"})
@@ -69,13 +78,22 @@ def list_shard_input(path: Path) -> tuple[dict[str, str], list[str], list[dict[s
     return sources, ids, errors
 
 
-def bundled_sample_shards(name: str, folder: Path) -> Path:
-    """Shards of a bundled sample set (``dms_ray.data.sample``), written once and reused."""
+def bundled_sample_shards(name: str, folder: storage.Location) -> storage.Location:
+    """Shards of a bundled sample set (``dms_ray.data.sample``), written once and reused (on an
+    object store: written locally, then each file uploaded in one PUT)."""
     from dms_ray.data.sample import sample_dataset
     from dms_ray.data.shards import write_stereo_shards
 
-    if not (folder.is_dir() and part_files(folder)):
+    if not storage.list_files(folder):
         samples = sample_dataset(name)
         extra = sorted({v for s in samples for v in (s.views or {})})  # rendered GT views
-        write_stereo_shards(samples, folder, overwrite=True, extra_views=extra)
-    return folder
+        if not storage.is_uri(folder):
+            write_stereo_shards(samples, folder, overwrite=True, extra_views=extra)
+            return storage.location(folder)
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="dms-sample-") as tmp:
+            writer = write_stereo_shards(samples, tmp, overwrite=True, extra_views=extra)
+            for f in writer.files:
+                storage.write_bytes(storage.join(folder, f.name), f.read_bytes())
+    return storage.location(folder)

@@ -5,7 +5,8 @@ temporary files, duplicate clean-up, the manifest) and holds it until it ends:
 
 * the file says who holds it (``host``, ``pid``, ``job_id``, the command), since when
   (``started``) and ``heartbeat``, rewritten every ``stale_after / 4`` seconds by a thread;
-* it is created with ``O_CREAT | O_EXCL``, so of two jobs starting together one wins;
+* it is created whole, without replacing (a hard link from a written temporary file, else
+  ``O_CREAT | O_EXCL``), so of two jobs starting together one wins;
 * a second job finds a live holder and is refused (:class:`LeaseHeldError`, naming it);
 * a dead holder's lease is taken over: the holder is dead when it ran on this host and its
   process is gone (or its pid now belongs to a process started later), or, on another host,
@@ -14,6 +15,26 @@ temporary files, duplicate clean-up, the manifest) and holds it until it ends:
   exactly one succeeds;
 * whatever temporary files are in the folder once the lease is held belong to dead jobs (or
   to this one), so the start-up sweep may remove dms-ray's own temporary files, and only those.
+
+**On an object store** (``OUTPUT`` is ``s3://…``, :mod:`dms_ray.data.storage`) there is no
+``O_EXCL`` and pyarrow exposes no conditional PUT (S3's ``If-None-Match: *``), so the rule is:
+
+* the lease object ``OUTPUT/.dms-ray-lease.json`` (the same JSON) is written only after a read
+  found none, or found a dead holder's; then the job waits :data:`SETTLE` seconds and reads it
+  back: the job named there holds the lease, any other starter sees a live holder and is
+  refused. Two jobs that both read "absent" before either PUT is visible would both write;
+  the read-back after the settle time catches every such pair whose PUTs land within it (S3 is
+  strongly consistent: read-after-write), so the window left is two starts within a few
+  milliseconds of each other *and* a PUT delayed past the settle time. It is not a lock: do not
+  start two jobs on one object-store output on purpose;
+* the heartbeat is rewritten every ``stale_after / 4`` seconds after checking that the object
+  still names this job; a job whose lease was overwritten finds out at its next heartbeat
+  (:class:`LeaseLostError`, logged);
+* a holder is dead by the same rule as on a filesystem: its pid on its own host, otherwise a
+  heartbeat older than ``stale_after`` (a pid means nothing on another host). A killed driver on
+  another machine therefore blocks its output for up to ``stale_after`` (60 s);
+* there are no temporary files to sweep (each object is one PUT), and no takeover lock file:
+  the takeover is the same check-then-put with read-back.
 """
 
 from __future__ import annotations
@@ -29,11 +50,16 @@ import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
+
 log = logging.getLogger(__name__)
 
 LEASE_FILE = ".dms-ray-lease.json"
 #: Seconds without a heartbeat after which a holder on another host counts as dead.
 STALE_AFTER = 60.0
+#: Object stores: seconds between writing the lease object and reading it back.
+SETTLE = 1.0
 
 
 class LeaseHeldError(RuntimeError):
@@ -96,7 +122,7 @@ class Holder:
 class Lease:
     """A held lease; :meth:`release` (or the context manager) gives it back."""
 
-    path: Path
+    path: Location
     holder: Holder
     stale_after: float = STALE_AFTER
     _stop: threading.Event = field(default_factory=threading.Event, repr=False)
@@ -112,9 +138,12 @@ class Lease:
         current = read_holder(self.path)
         if current is None or current.job_id != self.job_id:
             self.lost = True
-            raise LeaseLostError(f"{self.path.parent}: the lease of job {self.job_id} was taken "
-                                 f"over by {current.describe() if current else 'nobody'}")
+            raise LeaseLostError(f"{storage.parent(self.path)}: the lease of job {self.job_id} "
+                                 f"was taken over by {current.describe() if current else 'nobody'}")
         self.holder.heartbeat = time.time()
+        if storage.is_uri(self.path):  # one PUT
+            storage.write_bytes(self.path, json.dumps(asdict(self.holder)).encode())
+            return
         tmp = self.path.with_name(f"{self.path.name}.{self.job_id}.beat")
         tmp.write_text(json.dumps(asdict(self.holder)))
         os.replace(tmp, self.path)
@@ -123,8 +152,8 @@ class Lease:
         """Raise :class:`LeaseLostError` if the lease is no longer this job's."""
         current = read_holder(self.path)
         if self.lost or current is None or current.job_id != self.job_id:
-            raise LeaseLostError(f"{self.path.parent}: job {self.job_id} no longer holds the "
-                                 f"output folder")
+            raise LeaseLostError(f"{storage.parent(self.path)}: job {self.job_id} no longer "
+                                 f"holds the output folder")
 
     def _beat(self) -> None:
         while not self._stop.wait(self.stale_after / 4):
@@ -143,7 +172,7 @@ class Lease:
             self._thread.join(timeout=5)
         current = read_holder(self.path)
         if current is not None and current.job_id == self.job_id:
-            self.path.unlink(missing_ok=True)
+            storage.delete(self.path)
 
     def __enter__(self) -> Lease:
         return self
@@ -152,11 +181,11 @@ class Lease:
         self.release()
 
 
-def read_holder(path: Path) -> Holder | None:
-    """The holder a lease file names; None when there is no file. An unreadable file (a
-    half-written one from another tool) counts as a dead holder's."""
+def read_holder(path: Location) -> Holder | None:
+    """The holder a lease file (or object) names; None when there is none. An unreadable file
+    (a half-written one from another tool) counts as a dead holder's."""
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(storage.read_bytes(path).decode())
         return Holder(**data)
     except FileNotFoundError:
         return None
@@ -169,26 +198,48 @@ def acquire(output: str | os.PathLike, stale_after: float = STALE_AFTER,
     """Take the lease of ``output`` (created if missing), or raise :class:`LeaseHeldError`
     naming the live holder. A dead holder's lease is taken over (logged) under a takeover lock
     (``O_EXCL``), so of several takers exactly one gets it; ``wait``: seconds to wait for
-    another taker's lock."""
-    folder = Path(output)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / LEASE_FILE
+    another taker's lock. On an object store: the check-then-put rule of the module docstring."""
     now = time.time()
     me = Holder(uuid.uuid4().hex[:12], socket.gethostname(), os.getpid(),
                 " ".join(sys.argv)[:300] or "python", now, now, _start_time(os.getpid()))
+    if storage.is_uri(output):
+        return _acquire_object(storage.join(output, LEASE_FILE), me, stale_after, heartbeat)
+    folder = Path(output)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LEASE_FILE
     deadline = time.monotonic() + wait
     while time.monotonic() < deadline:
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            _create_whole(path, json.dumps(asdict(me)))
         except FileExistsError:
             if _take_over(path, me, stale_after):
                 return _held(path, me, stale_after, heartbeat)
             continue
-        with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(asdict(me)))
         return _held(path, me, stale_after, heartbeat)
     raise LeaseHeldError(f"{folder}: could not take the lease ({path}) in {wait:.0f} s: other "
                          f"jobs are starting on this folder")
+
+
+def _create_whole(path: Path, text: str) -> None:
+    """Create ``path`` holding ``text``, or raise ``FileExistsError``: written to a temporary
+    name, then hard-linked into place (``link`` fails when the name exists), so no other job
+    ever reads it empty (an ``O_EXCL`` file is visible before it is written: a racing taker
+    read it as an unreadable, dead holder's and took it over too). Where the filesystem has no
+    hard links: ``O_CREAT | O_EXCL``, then the write."""
+    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex[:12]}.new")
+    tmp.write_text(text)
+    try:
+        os.link(tmp, path)
+        return
+    except FileExistsError:
+        raise
+    except OSError:  # no hard links here (EPERM, ENOTSUP, …)
+        pass
+    finally:
+        tmp.unlink(missing_ok=True)
+    fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
 
 
 def _take_over(path: Path, me: Holder, stale_after: float) -> bool:
@@ -222,7 +273,27 @@ def _take_over(path: Path, me: Holder, stale_after: float) -> bool:
         lock.unlink(missing_ok=True)
 
 
-def _held(path: Path, me: Holder, stale_after: float, heartbeat: bool) -> Lease:
+def _acquire_object(path: str, me: Holder, stale_after: float, heartbeat: bool,
+                    settle: float | None = None) -> Lease:
+    """The object-store lease: read; a live holder is refused; absent or dead, write ``me`` in
+    one PUT, wait ``settle`` seconds and read it back (the last writer of a race holds it)."""
+    holder = read_holder(path)
+    if holder is not None and not holder.is_dead(stale_after):
+        raise LeaseHeldError(f"{storage.parent(path)}: another job is writing this output folder: "
+                             f"{holder.describe()}; wait for it, or use another --output")
+    storage.write_bytes(path, json.dumps(asdict(me)).encode())
+    time.sleep(SETTLE if settle is None else settle)
+    current = read_holder(path)
+    if current is None or current.job_id != me.job_id:
+        raise LeaseHeldError(f"{storage.parent(path)}: another job took the lease while this one "
+                             f"started: {current.describe() if current else 'nobody (released)'}")
+    if holder is not None:
+        log.warning("%s: took over the lease of %s, which is dead", storage.parent(path),
+                    holder.describe())
+    return _held(path, me, stale_after, heartbeat)
+
+
+def _held(path: Location, me: Holder, stale_after: float, heartbeat: bool) -> Lease:
     lease = Lease(path, me, stale_after)
     if heartbeat:
         lease._thread = threading.Thread(target=lease._beat, name="dms-ray-lease", daemon=True)

@@ -1,11 +1,14 @@
 """What the generation job leaves in ``OUTPUT``: view parts, the errors table, the summary.
 
 ``OUTPUT/views/part-<digest>.parquet`` holds one actor batch. Its name is the digest of what it
-holds (the sorted ``(sample_id, view, params_key)`` of its rows), and it is written to a
-temporary name and renamed, so a batch that Ray runs again (a restarted actor, a lost node)
-rewrites the same file instead of adding a second one. :func:`remove_duplicate_views` is the
-final check that keeps exactly one row per ``(sample_id, view)`` (earlier runs of older
-versions could leave more); :func:`views_on_disk` is what the summary counts.
+holds (the sorted ``(sample_id, view, params_key)`` of its rows), and it is written whole under
+that name (locally: a temporary name renamed; on an object store: one PUT, atomic per object),
+so a batch that Ray runs again (a restarted actor, a lost node) rewrites the same file instead
+of adding a second one. ``OUTPUT`` may be a local folder or a URI (``s3://…``): every function
+here goes through :mod:`dms_ray.data.storage`, and resume and the counts come from listing.
+:func:`remove_duplicate_views` is the final check that keeps exactly one row per
+``(sample_id, view)`` (earlier runs of older versions could leave more); :func:`views_on_disk`
+is what the summary counts.
 
 ``OUTPUT/errors/`` (``errors.parquet`` + ``errors.csv``: this run's failures),
 ``OUTPUT/summary.json`` (with :func:`stage_seconds`: where the time went) and the one-line
@@ -18,16 +21,15 @@ import csv
 import hashlib
 import io
 import json
-import os
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from dms_ray.data.shards import VIEW_SCHEMA, atomic_write_bytes, part_files, temp_path
+from dms_ray.data import storage
+from dms_ray.data.shards import VIEW_SCHEMA
+from dms_ray.data.storage import Location
 
 ERROR_SCHEMA = pa.schema([("sample_id", pa.string()), ("stage", pa.string()), ("message", pa.string())])
 
@@ -43,85 +45,81 @@ def part_name(keys: Iterable[tuple[str, str, str]]) -> str:
     return f"part-{hashlib.sha256(text.encode()).hexdigest()[:24]}.parquet"
 
 
-def _write_table(table: pa.Table, path: Path) -> None:
-    tmp = temp_path(path)
-    try:
-        pq.write_table(table, tmp)
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def write_part(directory: Path, rows: list[dict[str, Any]]) -> Path:
-    """One Parquet part named by its content, written atomically (an existing part of the same
-    name holds the same views and is replaced by an identical file)."""
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / part_name((r["sample_id"], r["view"], r["params_key"]) for r in rows)
-    _write_table(pa.Table.from_pylist(rows, schema=VIEW_SCHEMA), path)
+def write_part(directory: Location, rows: list[dict[str, Any]]) -> Location:
+    """One Parquet part named by its content, written whole (locally renamed into place, on an
+    object store one PUT): an existing part of the same name holds the same views and is
+    replaced by an identical file."""
+    storage.make_dirs(directory)
+    path = storage.join(directory, part_name((r["sample_id"], r["view"], r["params_key"])
+                                             for r in rows))
+    storage.write_parquet(pa.Table.from_pylist(rows, schema=VIEW_SCHEMA), path)
     return path
 
 
 QUARANTINE = "quarantine"
 
 
-def quarantine_foreign_parts(views_dir: Path) -> list[dict[str, str]]:
+def quarantine_foreign_parts(views_dir: Location) -> list[dict[str, str]]:
     """Move every ``views_dir`` Parquet file that is not a readable view part (corrupt, not
     Parquet, another schema) to ``OUTPUT/quarantine/`` and return an error row for each. Its
     samples then count as missing, so this run generates them again. Call it holding the
-    folder's lease (a live job's part is never half-visible: parts are renamed into place)."""
+    folder's lease (a live job's part is never half-visible: parts are renamed into place, or
+    one PUT each on an object store). On an object store the move is a copy then a delete."""
     rows: list[dict[str, str]] = []
-    if not views_dir.is_dir():
+    views_dir = storage.location(views_dir)
+    files = storage.list_files(views_dir)
+    if not files:
         return rows
     wanted = set(VIEW_SCHEMA.names)
-    for f in part_files(views_dir):
+    for f in files:
         try:
-            names = set(pq.read_schema(f).names)
+            names = set(storage.read_schema(f).names)
             problem = "" if wanted <= names else (
                 f"not a view part: it lacks the columns {sorted(wanted - names)}")
             if not problem:
-                pq.read_table(f, columns=["sample_id", "view", "params_key"])
+                storage.read_parquet(f, columns=["sample_id", "view", "params_key"])
         except (pa.ArrowException, OSError) as exc:
             problem = f"unreadable Parquet ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
         if not problem:
             continue
-        target = views_dir.parent / QUARANTINE / f.name
-        while target.exists():
-            target = target.with_name(f"{target.stem}.again{target.suffix}")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(f, target)
+        fname = storage.name(f)
+        stem, dot, suffix = fname.rpartition(".")
+        folder = storage.join(storage.parent(views_dir), QUARANTINE)
+        target_name = fname
+        while storage.exists(storage.join(folder, target_name)):
+            stem = f"{stem}.again"
+            target_name = f"{stem}{dot}{suffix}"
+        storage.make_dirs(folder)
+        storage.move(f, storage.join(folder, target_name))
         rows.append({"sample_id": "", "stage": "quarantine",
-                     "message": f"views/{f.name}: {problem}; moved to {QUARANTINE}/{target.name}, "
+                     "message": f"views/{fname}: {problem}; moved to {QUARANTINE}/{target_name}, "
                                 f"its samples are generated again"})
     return rows
 
 
-def views_on_disk(views_dir: Path) -> dict[tuple[str, str], list[str]]:
+def views_on_disk(views_dir: Location) -> dict[tuple[str, str], list[str]]:
     """(sample_id, view) -> the params_key of every row that holds it (more than one = a
-    duplicate). Run :func:`quarantine_foreign_parts` first: an unreadable part raises here."""
+    duplicate), from listing ``views_dir``. Run :func:`quarantine_foreign_parts` first: an
+    unreadable part raises here."""
     out: dict[tuple[str, str], list[str]] = {}
-    if not views_dir.is_dir():
-        return out
-    for f in part_files(views_dir):
-        t = pq.read_table(f, columns=["sample_id", "view", "params_key"])
+    for f in storage.list_files(views_dir):
+        t = storage.read_parquet(f, columns=["sample_id", "view", "params_key"])
         for sid, view, key in zip(*(t.column(c).to_pylist() for c in t.column_names)):
             out.setdefault((sid, view), []).append(key)
     return out
 
 
-def remove_duplicate_views(views_dir: Path, keys: dict[str, str] | None = None) -> int:
+def remove_duplicate_views(views_dir: Location, keys: dict[str, str] | None = None) -> int:
     """Keep one row per ``(sample_id, view)``: the first (in part-name order) made with this
     run's recipe (``keys``: view -> params_key), else the first. Parts holding a row not kept
-    are rewritten without it (atomically) or removed when nothing is left. Returns the number
-    of rows removed."""
-    if not views_dir.is_dir():
-        return 0
+    are rewritten without it (whole, under the same name) or removed when nothing is left.
+    Returns the number of rows removed."""
     keys = keys or {}
-    rows: list[tuple[Path, list[tuple[tuple[str, str], str]]]] = []
-    keeper: dict[tuple[str, str], tuple[Path, int]] = {}
+    rows: list[tuple[Location, list[tuple[tuple[str, str], str]]]] = []
+    keeper: dict[tuple[str, str], tuple[Location, int]] = {}
     best_matches: dict[tuple[str, str], bool] = {}
-    for f in part_files(views_dir):
-        t = pq.read_table(f, columns=["sample_id", "view", "params_key"])
+    for f in storage.list_files(views_dir):
+        t = storage.read_parquet(f, columns=["sample_id", "view", "params_key"])
         here = list(zip(zip(t.column("sample_id").to_pylist(), t.column("view").to_pylist()),
                         t.column("params_key").to_pylist()))
         rows.append((f, here))
@@ -138,23 +136,24 @@ def remove_duplicate_views(views_dir: Path, keys: dict[str, str] | None = None) 
             continue
         removed += len(here) - len(keep)
         if keep:
-            _write_table(pq.read_table(f).take(pa.array(keep)), f)
+            storage.write_parquet(storage.read_parquet(f).take(pa.array(keep)), f)
         else:
-            f.unlink()
+            storage.delete(f)
     return removed
 
 
-def write_errors(output: Path, errors: list[dict[str, str]]) -> None:
+def write_errors(output: Location, errors: list[dict[str, str]]) -> None:
     """``OUTPUT/errors/errors.parquet`` and ``errors.csv``: this run's failures (replaced each run,
     so a sample that succeeds on a re-run leaves the list)."""
-    folder = output / "errors"
-    folder.mkdir(parents=True, exist_ok=True)
-    _write_table(pa.Table.from_pylist(errors, schema=ERROR_SCHEMA), folder / "errors.parquet")
+    folder = storage.join(output, "errors")
+    storage.make_dirs(folder)
+    storage.write_parquet(pa.Table.from_pylist(errors, schema=ERROR_SCHEMA),
+                          storage.join(folder, "errors.parquet"))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=["sample_id", "stage", "message"])
     w.writeheader()
     w.writerows(errors)
-    atomic_write_bytes(folder / "errors.csv", buf.getvalue().encode())
+    storage.write_bytes(storage.join(folder, "errors.csv"), buf.getvalue().encode())
 
 
 def stage_seconds(rows: Iterable[dict[str, Any]], started: float, ended: float) -> dict[str, float]:
@@ -236,6 +235,6 @@ class Summary:
             lines.append(f"errors:   {self.output}/errors/errors.csv ({self.failed} failed)")
         return "\n".join(lines)
 
-    def write(self, output: Path) -> None:
+    def write(self, output: Location) -> None:
         record = {**asdict(self), "views_per_s": self.views_per_s}
-        atomic_write_bytes(output / "summary.json", json.dumps(record, indent=2).encode())
+        storage.write_bytes(storage.join(output, "summary.json"), json.dumps(record, indent=2).encode())

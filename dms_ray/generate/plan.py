@@ -182,7 +182,7 @@ def generator_id(name: str, unet_path: str = "") -> str:
     return f"{'tiny' if name == 'tiny' else folder.name}-{h.hexdigest()[:12]}"
 
 
-def existing_views(views_dir: Path) -> dict[tuple[str, str], str]:
+def existing_views(views_dir: Path | str) -> dict[tuple[str, str], str]:
     """(sample_id, view) -> params_key of what ``views_dir`` already holds."""
     from dms_ray.generate.outputs import views_on_disk
 

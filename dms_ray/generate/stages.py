@@ -26,17 +26,17 @@ import socket
 import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
+from pathlib import PurePosixPath
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
+from dms_ray.data import storage
 from dms_ray.data.codec import encode_png
 from dms_ray.data.sample_ids import id_relpath, inside
-from dms_ray.data.shards import StereoSample, atomic_write_bytes, decode_sample, view_row
+from dms_ray.data.shards import StereoSample, decode_sample, view_row
 from dms_ray.generate.outputs import TIMING_FIELDS, write_part
 from dms_ray.generate.plan import GenerateConfig, generator_id, view_keys
 from dms_ray.generate.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw
@@ -143,7 +143,8 @@ class PrepareUnits:
                     ) -> dict[str, dict[str, Any]]:
         out: dict[str, dict[str, Any]] = {}
         try:
-            table = pq.read_table(file, columns=SHARD_COLUMNS, filters=[("sample_id", "in", ids)])
+            table = storage.read_parquet(file, columns=SHARD_COLUMNS,
+                                         filters=[("sample_id", "in", ids)])
             rows = table.to_pylist()
         except Exception as exc:  # pyarrow raises several types for a damaged file
             return {sid: error_row(sid, todo[sid], f"{file}: unreadable: {exc}")
@@ -184,7 +185,7 @@ class ViewWriter:
         from dms_ray.generator.sampler import DMSGenerator
 
         self.cfg = cfg
-        self.output = Path(cfg.output)
+        self.output = storage.location(cfg.output)  # a Path, or a URI (s3://…)
         dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.model = load(cfg.model, unet=cfg.unet or None, widen=cfg.widen,
                           conventions=cfg.conventions)
@@ -288,7 +289,7 @@ class ViewWriter:
         try:
             with clock("write_s"):
                 if rows:
-                    write_part(self.output / "views", rows)
+                    write_part(storage.join(self.output, "views"), rows)
         except OSError as exc:  # disk full, permissions, …: this unit fails, the others go on
             message = f"{type(exc).__name__}: {exc}"
             return status + [status_row(s.sample_id, "failed", "write", message, worker=self.worker)
@@ -307,8 +308,9 @@ class ViewWriter:
     def _extras(self, sample: StereoSample, generated: dict[str, np.ndarray]) -> None:
         if self.cfg.png_tree:
             for n, img in generated.items():  # named after the id, proven inside OUTPUT/png/
-                path = inside(self.output / "png" / n, id_relpath(sample.sample_id, ".png"))
-                atomic_write_bytes(path, encode_png(img))
+                storage.write_bytes(self._inside(storage.join(self.output, "png", n),
+                                                 id_relpath(sample.sample_id, ".png")),
+                                    encode_png(img))
         if sample.sample_id in self.picture_ids:
             self._pictures(sample, generated)
 
@@ -318,10 +320,20 @@ class ViewWriter:
         views = {"l": sample.left, "r": sample.right, **generated}
         positions = {"l": 0.0, "r": 1.0, **{n: self.specs[n].position for n in generated}}
         safe = str(id_relpath(sample.sample_id)).replace("/", "__")
-        folder = self.output / "pictures"
-        atomic_write_bytes(inside(folder, f"{safe}_views.png"),
-                           encode_png(pictures.view_sheet(views, positions=positions)))
+        folder = storage.join(self.output, "pictures")
+        storage.write_bytes(self._inside(folder, f"{safe}_views.png"),
+                            encode_png(pictures.view_sheet(views, positions=positions)))
         if sample.disp_left is not None and np.isfinite(sample.disp_left).any():
             sheet = pictures.warp_sheet({n: v for n, v in views.items() if n != "l"}, positions,
                                         sample.disp_left, sample.left)
-            atomic_write_bytes(inside(folder, f"{safe}_warped.png"), encode_png(sheet))
+            storage.write_bytes(self._inside(folder, f"{safe}_warped.png"), encode_png(sheet))
+
+    @staticmethod
+    def _inside(folder: storage.Location, relative: str | PurePosixPath) -> storage.Location:
+        """``folder / relative``, proven inside ``folder`` (``id_relpath`` names hold no ``..``
+        part; locally also checked on the normalised path)."""
+        if storage.is_uri(folder):
+            if any(p in ("", ".", "..") for p in str(relative).split("/")):
+                raise ValueError(f"{relative}: outside the output folder {folder}")
+            return storage.join(folder, str(relative))
+        return inside(folder, relative)
