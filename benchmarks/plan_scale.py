@@ -5,7 +5,7 @@
 "Planning" is everything the driver does before the first unit can be generated, without Ray
 and without generating: listing the input shards (``list_shard_input``: ids, sources, id checks,
 duplicates), resume against an output folder that already holds half the views (the quarantine
-check, the duplicate clean-up, ``existing_views``, ``plan_work``), and building the units and
+check, the duplicate clean-up and what is on disk (``scan_views``), ``plan_work``), and building the units and
 their Ray Data rows (``work_units``, ``unit_rows``). Each size is prepared in one process (shards
 of 5 000 rows with empty image bytes, and view parts of ``batch_size`` samples x 2 views, as
 the job writes them) and planned in a fresh one, whose peak RSS (``ru_maxrss``) is reported, so
@@ -64,8 +64,8 @@ def prepare(folder: Path, n: int, batch_size: int) -> None:
 def plan(folder: Path, batch_size: int) -> dict[str, float]:
     """Time each planning phase (what ``run_generate`` does before its Ray Data plan)."""
     from dms_ray.generate.inputs import list_shard_input
-    from dms_ray.generate.outputs import quarantine_foreign_parts, remove_duplicate_views
-    from dms_ray.generate.plan import existing_views, plan_work, work_units
+    from dms_ray.generate.outputs import quarantine_foreign_parts, scan_views
+    from dms_ray.generate.plan import plan_work, work_units
     from dms_ray.generate.stages import unit_rows
 
     out, views = folder / "out", folder / "out" / "views"
@@ -73,9 +73,8 @@ def plan(folder: Path, batch_size: int) -> dict[str, float]:
     t = [time.perf_counter()]
     sources, ids, errors = list_shard_input(folder / "shards")
     t.append(time.perf_counter())
-    quarantine_foreign_parts(views)
-    remove_duplicate_views(views, keys)
-    have = existing_views(views)
+    quarantine_foreign_parts(views)  # as the job does: the check, then one scan
+    _, have = scan_views(views, keys)
     todo = plan_work(ids, keys, have, False, out).todo
     t.append(time.perf_counter())
     units = work_units(list(todo), batch_size)

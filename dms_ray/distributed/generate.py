@@ -55,14 +55,13 @@ from dms_ray.generate.lease import acquire
 from dms_ray.generate.outputs import (
     Summary,
     quarantine_foreign_parts,
-    remove_duplicate_views,
+    scan_views,
     stage_seconds,
     write_errors,
 )
 from dms_ray.generate.plan import (
     GenerateConfig,
     Plan,
-    existing_views,
     generator_id,
     model_bytes,
     plan_work,
@@ -296,10 +295,9 @@ def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
     gen_id = generator_id(cfg.model, cfg.unet)
     conventions = run_conventions(cfg)
     keys = view_keys(cfg, gen_id, conventions)
-    dupes = remove_duplicate_views(views_dir, keys)  # a duplicate keeps this recipe's row
+    dupes, before = scan_views(views_dir, keys)  # one scan; a duplicate keeps this recipe's row
     if dupes:
         log.warning("%s: removed %d duplicate view row(s) left by an earlier run", views_dir, dupes)
-    before = existing_views(views_dir)
     plan = plan_work(ids, keys, before, cfg.overwrite, output)
     plan.errors = list_errors
     manifest = {"generator": gen_id, "model": cfg.model, "unet": cfg.unet,
@@ -370,10 +368,9 @@ def account(output: Location, plan: Plan, keys: dict[str, str], before: dict[tup
     parameters; any other sample to do is failed, with its actor's message or "no output"."""
     views_dir = storage.join(output, "views")
     errors = list(plan.errors) + quarantine_foreign_parts(views_dir)  # appeared during the run
-    dupes = remove_duplicate_views(views_dir, keys)
+    dupes, have = scan_views(views_dir, keys)
     if dupes:
         log.warning("%s: removed %d duplicate view row(s)", views_dir, dupes)
-    have = existing_views(views_dir)
     written, new_views, workers = 0, 0, {}
     for sid, names in plan.todo.items():
         row = status.get(sid, {})

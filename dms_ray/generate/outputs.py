@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import pyarrow as pa
+import pyarrow.dataset as pads
 
 from dms_ray.data import storage
 from dms_ray.data.shards import VIEW_SCHEMA
@@ -59,6 +60,51 @@ def write_part(directory: Location, rows: list[dict[str, Any]]) -> Location:
 QUARANTINE = "quarantine"
 
 
+KEY_COLUMNS = ["sample_id", "view", "params_key"]
+SCAN_CHUNK = 1000  # parts read per pyarrow.dataset scan
+PartKeys = list[tuple[Location, list[tuple[tuple[str, str], str]]]]
+
+
+def _read_all_keys(files: list[Location]) -> PartKeys | None:
+    """Every part's ``((sample_id, view), params_key)`` rows, in one multi-threaded read of all
+    files (``pyarrow.dataset``: one scan instead of a read per part, ~0.3 ms per part on 2
+    cores); None when a file cannot be read or lacks the columns (then the per-file path
+    sorts them out)."""
+    if not files:
+        return []
+    fs, _ = storage.resolve(files[0])
+    paths = [storage.resolve(f)[1] for f in files]
+    by_path: dict[str, list[tuple[tuple[str, str], str]]] = {p: [] for p in paths}
+    for start in range(0, len(paths), SCAN_CHUNK):  # bounded memory: a chunk of files at once
+        try:
+            table = pads.dataset(paths[start:start + SCAN_CHUNK], filesystem=fs,
+                                 format="parquet").to_table(columns=[*KEY_COLUMNS, "__filename"])
+        except (pa.ArrowException, OSError):
+            return None
+        if table.num_rows and table.column("sample_id").null_count:
+            return None  # a part of another schema
+        for sid, view, key, fname in zip(*(table.column(c).to_pylist()
+                                           for c in [*KEY_COLUMNS, "__filename"])):
+            by_path[fname].append(((sid, view), key))
+    return [(f, by_path[p]) for f, p in zip(files, paths)]
+
+
+def part_keys(views_dir: Location) -> PartKeys:
+    """Each part of ``views_dir`` (in name order) with its ``((sample_id, view), params_key)``
+    rows, in order. Run :func:`quarantine_foreign_parts` first: an unreadable part raises."""
+    files = storage.list_files(views_dir)
+    fast = _read_all_keys(files)
+    if fast is not None:
+        return fast
+    out: PartKeys = []
+    for f in files:
+        t = storage.read_parquet(f, columns=KEY_COLUMNS)
+        out.append((f, list(zip(zip(t.column("sample_id").to_pylist(),
+                                    t.column("view").to_pylist()),
+                                t.column("params_key").to_pylist()))))
+    return out
+
+
 def quarantine_foreign_parts(views_dir: Location) -> list[dict[str, str]]:
     """Move every ``views_dir`` Parquet file that is not a readable view part (corrupt, not
     Parquet, another schema) to ``OUTPUT/quarantine/`` and return an error row for each. Its
@@ -68,8 +114,8 @@ def quarantine_foreign_parts(views_dir: Location) -> list[dict[str, str]]:
     rows: list[dict[str, str]] = []
     views_dir = storage.location(views_dir)
     files = storage.list_files(views_dir)
-    if not files:
-        return rows
+    if not files or _read_all_keys(files) is not None:
+        return rows  # every part reads with the key columns (the usual case: one scan)
     wanted = set(VIEW_SCHEMA.names)
     for f in files:
         try:
@@ -102,10 +148,9 @@ def views_on_disk(views_dir: Location) -> dict[tuple[str, str], list[str]]:
     duplicate), from listing ``views_dir``. Run :func:`quarantine_foreign_parts` first: an
     unreadable part raises here."""
     out: dict[tuple[str, str], list[str]] = {}
-    for f in storage.list_files(views_dir):
-        t = storage.read_parquet(f, columns=["sample_id", "view", "params_key"])
-        for sid, view, key in zip(*(t.column(c).to_pylist() for c in t.column_names)):
-            out.setdefault((sid, view), []).append(key)
+    for _, here in part_keys(views_dir):
+        for pair, key in here:
+            out.setdefault(pair, []).append(key)
     return out
 
 
@@ -114,15 +159,18 @@ def remove_duplicate_views(views_dir: Location, keys: dict[str, str] | None = No
     run's recipe (``keys``: view -> params_key), else the first. Parts holding a row not kept
     are rewritten without it (whole, under the same name) or removed when nothing is left.
     Returns the number of rows removed."""
+    return scan_views(views_dir, keys)[0]
+
+
+def scan_views(views_dir: Location, keys: dict[str, str] | None = None
+               ) -> tuple[int, dict[tuple[str, str], str]]:
+    """One scan of ``views_dir``: remove duplicates as :func:`remove_duplicate_views` does and
+    say what is left: ``(rows removed, (sample_id, view) -> params_key)``."""
     keys = keys or {}
-    rows: list[tuple[Location, list[tuple[tuple[str, str], str]]]] = []
+    rows = part_keys(views_dir)
     keeper: dict[tuple[str, str], tuple[Location, int]] = {}
     best_matches: dict[tuple[str, str], bool] = {}
-    for f in storage.list_files(views_dir):
-        t = storage.read_parquet(f, columns=["sample_id", "view", "params_key"])
-        here = list(zip(zip(t.column("sample_id").to_pylist(), t.column("view").to_pylist()),
-                        t.column("params_key").to_pylist()))
-        rows.append((f, here))
+    for f, here in rows:
         for i, (pair, key) in enumerate(here):
             best = keeper.get(pair)
             matches = keys.get(pair[1]) == key
@@ -130,8 +178,10 @@ def remove_duplicate_views(views_dir: Location, keys: dict[str, str] | None = No
                 keeper[pair] = (f, i)
                 best_matches[pair] = matches
     removed = 0
+    have: dict[tuple[str, str], str] = {}
     for f, here in rows:
         keep = [i for i, (pair, _) in enumerate(here) if keeper[pair] == (f, i)]
+        have.update(here[i] for i in keep)
         if len(keep) == len(here):
             continue
         removed += len(here) - len(keep)
@@ -139,7 +189,7 @@ def remove_duplicate_views(views_dir: Location, keys: dict[str, str] | None = No
             storage.write_parquet(storage.read_parquet(f).take(pa.array(keep)), f)
         else:
             storage.delete(f)
-    return removed
+    return removed, have
 
 
 def write_errors(output: Location, errors: list[dict[str, str]]) -> None:
