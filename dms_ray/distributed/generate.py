@@ -180,12 +180,14 @@ def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
         ray.init(log_to_driver=False)
     t0 = time.perf_counter()
     # 2. list the input (a bundled sample is first written as shards beside the output)
-    ids, sources, loader, list_errors = _list_input(cfg, output)
+    pixels: dict[str, int] = {}  # H x W per sample where the shard rows say (units by cost)
+    ids, sources, loader, list_errors = _list_input(cfg, output, pixels)
     list_errors = quarantined + list_errors
     n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
     # 3. resume: keep only what is missing for these parameters
     plan, gen_id, keys, before = _plan(cfg, output, ids, list_errors)
-    units = work_units(list(plan.todo), cfg.batch_size)
+    todo = list(plan.todo)
+    units = work_units(todo, cfg.batch_size, pixels if all(pixels.get(s) for s in todo) else None)
     log.info("%d inputs: %d to do in %d unit(s), %d already written", plan.inputs, len(plan.todo),
              len(units), len(plan.skipped))
     # 4.-5. the Ray Data plan, run
@@ -259,10 +261,10 @@ def _prepare_output(cfg: GenerateConfig, output: Location) -> list[dict[str, str
     return quarantined
 
 
-def _list_input(cfg: GenerateConfig, output: Location
+def _list_input(cfg: GenerateConfig, output: Location, pixels: dict[str, int]
                 ) -> tuple[list[str], dict[str, Any], Any, list[dict[str, str]]]:
     """(sample ids, each id's source, the loader of a dataset layout's references or None, error
-    rows of unreadable shard files)."""
+    rows of unreadable shard files); ``pixels`` gets each shard sample's H x W."""
     in_path = storage.location(cfg.input)
     dataset = detect_dataset(cfg.input) if cfg.dataset == "auto" else cfg.dataset
     if storage.is_uri(in_path) and dataset not in ("shards", "sample"):
@@ -274,7 +276,7 @@ def _list_input(cfg: GenerateConfig, output: Location
     loader = None
     if dataset in ("shards", "sample"):
         sources: dict[str, Any]
-        sources, ids, list_errors = list_shard_input(in_path)
+        sources, ids, list_errors = list_shard_input(in_path, pixels)
     else:
         from dms_ray.data import layouts
 

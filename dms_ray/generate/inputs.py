@@ -44,23 +44,30 @@ def detect_dataset(input_path: str) -> str:
                      f"with --dataset ({LAYOUT_NAMES})")
 
 
-def list_shard_input(path: storage.Location
+def list_shard_input(path: storage.Location, pixels: dict[str, int] | None = None
                      ) -> tuple[dict[str, str], list[str], list[dict[str, str]]]:
     """Each sample's shard file (sample_id -> path), the sample ids in file order, and one error
     row per unreadable file, per unusable id (``dms_ray.data.sample_ids``) and per repeated
-    copy of an id (naming both files; the first copy is the one generated)."""
+    copy of an id (naming both files; the first copy is the one generated). ``pixels``, if
+    given, is filled with each listed sample's ``height x width`` from the same read (what
+    :func:`~dms_ray.generate.plan.work_units` sizes units by)."""
     sources: dict[str, str] = {}
     ids: list[str] = []
     errors: list[dict[str, str]] = []
     files = part_files(path)
     for f in files:
         try:
-            found = storage.read_parquet(f, columns=["sample_id"]).column("sample_id").to_pylist()
+            table = storage.read_parquet(f, columns=["sample_id", "height", "width"]
+                                         if pixels is not None else ["sample_id"])
+            found = table.column("sample_id").to_pylist()
+            sizes = ([int(h or 0) * int(w or 0) for h, w in zip(table.column("height").to_pylist(),
+                                                                 table.column("width").to_pylist())]
+                     if pixels is not None else [0] * len(found))
         except Exception as exc:  # pyarrow raises several types for a corrupt file
             errors.append({"sample_id": str(f), "stage": "read",
                            "message": f"{f}: unreadable Parquet shard: {exc}"})
             continue
-        for sid in found:
+        for sid, size in zip(found, sizes):
             try:
                 check_sample_id(sid, str(f))
             except SampleIdError as exc:  # an error row (escaped id), the rest go on
@@ -73,6 +80,8 @@ def list_shard_input(path: storage.Location
                 continue
             ids.append(sid)
             sources[sid] = str(f)
+            if pixels is not None:
+                pixels[sid] = size
     if not files:
         raise ShardError(f"{path}: no .parquet shard files")
     return sources, ids, errors
