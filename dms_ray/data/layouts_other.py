@@ -108,8 +108,6 @@ class FlyingThings3DLayout(Layout):
             yield from self._listed_refs()
             return
         frames = self._require_dir(self.root / f"frames_{self.render_pass}" / str(self.split))
-        disp_root = self.root / "disparity" / str(self.split)
-        has_gt = disp_root.is_dir()
         for letter in _subdirs(frames):
             for seq in _subdirs(frames / letter):
                 seq_dir = frames / letter / seq
@@ -117,16 +115,7 @@ class FlyingThings3DLayout(Layout):
                 stems += _orphan_rights(stems, _stems(seq_dir / "right", (".png",)),
                                         seq_dir / "right")
                 for stem in stems:
-                    disp = disp_root / letter / seq
-                    yield SampleRef(
-                        sample_id=f"{self.name}/{self.split}/{letter}/{seq}/{stem}",
-                        dataset=self.name,
-                        split=self.split_name,
-                        left=str(seq_dir / "left" / f"{stem}.png"),
-                        right=str(seq_dir / "right" / f"{stem}.png"),
-                        disp_left=str(disp / "left" / f"{stem}.pfm") if has_gt else None,
-                        disp_right=str(disp / "right" / f"{stem}.pfm") if has_gt else None,
-                    )
+                    yield self._frame_ref(str(self.split), letter, seq, stem)
 
 
 class SintelLayout(Layout):
