@@ -64,7 +64,7 @@ def prepare(folder: Path, n: int, batch_size: int) -> None:
 def plan(folder: Path, batch_size: int) -> dict[str, float]:
     """Time each planning phase (what ``run_generate`` does before its Ray Data plan)."""
     from dms_ray.generate.inputs import list_shard_input
-    from dms_ray.generate.outputs import quarantine_foreign_parts, scan_views
+    from dms_ray.generate.outputs import scan_views
     from dms_ray.generate.plan import plan_work, work_units
     from dms_ray.generate.stages import unit_rows
 
@@ -73,8 +73,7 @@ def plan(folder: Path, batch_size: int) -> dict[str, float]:
     t = [time.perf_counter()]
     sources, ids, errors = list_shard_input(folder / "shards")
     t.append(time.perf_counter())
-    quarantine_foreign_parts(views)  # as the job does: the check, then one scan
-    _, have = scan_views(views, keys)
+    _, _, have = scan_views(views, keys)  # as the job does: one scan
     todo = plan_work(ids, keys, have, False, out).todo
     t.append(time.perf_counter())
     units = work_units(list(todo), batch_size)

@@ -82,13 +82,15 @@ def test_overwrite_refuses_a_symlinked_views_folder_and_deletes_nothing(tmp_path
     assert not (out / "png").exists()
 
 
-def test_start_up_quarantines_before_anything_reads_the_parts(tmp_path):
-    from dms_ray.distributed.generate import _prepare_output
+def test_the_planning_scan_quarantines_before_it_counts(tmp_path):
+    from dms_ray.generate.outputs import scan_views
 
     out = tmp_path / "out"
-    (out / "views").mkdir(parents=True)
+    write_part(out / "views", [_row("s1", "ll", "old"), _row("s2", "ll", "new")])
+    write_part(out / "views", [_row("s1", "ll", "new")])
     (out / "views" / "part-bad.parquet").write_bytes(b"not parquet")
-    rows = _prepare_output(_cfg(tmp_path), out)
-    assert [r["stage"] for r in rows] == ["quarantine"]
+    quarantined, removed, have = scan_views(out / "views", {"ll": "new"})
+    assert [r["stage"] for r in quarantined] == ["quarantine"]
     assert (out / QUARANTINE / "part-bad.parquet").is_file()
-    assert views_on_disk(out / "views") == {}
+    assert removed == 1 and have == {("s1", "ll"): "new", ("s2", "ll"): "new"}
+    assert scan_views(out / "views", {"ll": "new"}) == ([], 0, have)  # one clean scan now

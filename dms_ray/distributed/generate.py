@@ -54,7 +54,6 @@ from dms_ray.generate.inputs import bundled_sample_shards, detect_dataset, list_
 from dms_ray.generate.lease import acquire
 from dms_ray.generate.outputs import (
     Summary,
-    quarantine_foreign_parts,
     scan_views,
     stage_seconds,
     write_errors,
@@ -175,14 +174,13 @@ def run_generate(cfg: GenerateConfig, progress: bool = True) -> Summary:
 
 def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
     # 1. clean what killed runs left (the lease is held: no live job is writing here)
-    quarantined = _prepare_output(cfg, output)
+    _prepare_output(cfg, output)
     if not ray.is_initialized():
         ray.init(log_to_driver=False)
     t0 = time.perf_counter()
     # 2. list the input (a bundled sample is first written as shards beside the output)
     pixels: dict[str, int] = {}  # H x W per sample where the shard rows say (units by cost)
     ids, sources, loader, list_errors = _list_input(cfg, output, pixels)
-    list_errors = quarantined + list_errors
     n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
     # 3. resume: keep only what is missing for these parameters
     plan, gen_id, keys, before = _plan(cfg, output, ids, list_errors)
@@ -228,19 +226,15 @@ class OutputFolderError(ValueError):
     """The output folder cannot be used as asked (e.g. ``--overwrite`` through a link)."""
 
 
-def _prepare_output(cfg: GenerateConfig, output: Location) -> list[dict[str, str]]:
-    """Clear the output for ``--overwrite`` (never through a symbolic link), remove dms-ray's
-    temporary files of killed runs (an object store has none: one PUT per object) and
-    quarantine foreign or corrupt view parts; the error rows of what was quarantined. Called
-    holding the lease."""
+def _prepare_output(cfg: GenerateConfig, output: Location) -> None:
+    """Clear the output for ``--overwrite`` (never through a symbolic link) and remove dms-ray's
+    temporary files of killed runs (an object store has none: one PUT per object). Called
+    holding the lease; the planning scan then quarantines foreign parts."""
     if storage.is_uri(output):
         if cfg.overwrite:
             for sub in ("views", "png", "pictures", "errors"):
                 storage.delete_tree(storage.join(output, sub))
-        quarantined = quarantine_foreign_parts(storage.join(output, "views"))
-        for row in quarantined:
-            log.warning("%s", row["message"])
-        return quarantined
+        return
     if cfg.overwrite:
         for sub in ("views", "png", "pictures", "errors"):
             target = output / sub
@@ -255,10 +249,6 @@ def _prepare_output(cfg: GenerateConfig, output: Location) -> list[dict[str, str
     stale = remove_stale_temp_files(output)
     if stale:
         log.info("removed %d temporary file(s) left by an interrupted run", len(stale))
-    quarantined = quarantine_foreign_parts(output / "views")
-    for row in quarantined:
-        log.warning("%s", row["message"])
-    return quarantined
 
 
 def _list_input(cfg: GenerateConfig, output: Location, pixels: dict[str, int]
@@ -297,11 +287,14 @@ def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
     gen_id = generator_id(cfg.model, cfg.unet)
     conventions = run_conventions(cfg)
     keys = view_keys(cfg, gen_id, conventions)
-    dupes, before = scan_views(views_dir, keys)  # one scan; a duplicate keeps this recipe's row
+    # one scan: foreign parts quarantined, a duplicate keeps this recipe's row, what is there
+    quarantined, dupes, before = scan_views(views_dir, keys)
+    for row in quarantined:
+        log.warning("%s", row["message"])
     if dupes:
         log.warning("%s: removed %d duplicate view row(s) left by an earlier run", views_dir, dupes)
     plan = plan_work(ids, keys, before, cfg.overwrite, output)
-    plan.errors = list_errors
+    plan.errors = quarantined + list_errors
     manifest = {"generator": gen_id, "model": cfg.model, "unet": cfg.unet,
                 "conventions": conventions.describe(cfg.pad_to),
                 "views": {n: s.position for n, s in cfg.specs.items()},
@@ -369,8 +362,8 @@ def account(output: Location, plan: Plan, keys: dict[str, str], before: dict[tup
     first): a sample is written when every view asked for it is on disk with this run's
     parameters; any other sample to do is failed, with its actor's message or "no output"."""
     views_dir = storage.join(output, "views")
-    errors = list(plan.errors) + quarantine_foreign_parts(views_dir)  # appeared during the run
-    dupes, have = scan_views(views_dir, keys)
+    quarantined, dupes, have = scan_views(views_dir, keys)  # a foreign part may appear meanwhile
+    errors = list(plan.errors) + quarantined
     if dupes:
         log.warning("%s: removed %d duplicate view row(s)", views_dir, dupes)
     written, new_views, workers = 0, 0, {}

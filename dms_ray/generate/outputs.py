@@ -159,15 +159,19 @@ def remove_duplicate_views(views_dir: Location, keys: dict[str, str] | None = No
     run's recipe (``keys``: view -> params_key), else the first. Parts holding a row not kept
     are rewritten without it (whole, under the same name) or removed when nothing is left.
     Returns the number of rows removed."""
-    return scan_views(views_dir, keys)[0]
+    return scan_views(views_dir, keys)[1]
 
 
 def scan_views(views_dir: Location, keys: dict[str, str] | None = None
-               ) -> tuple[int, dict[tuple[str, str], str]]:
-    """One scan of ``views_dir``: remove duplicates as :func:`remove_duplicate_views` does and
-    say what is left: ``(rows removed, (sample_id, view) -> params_key)``."""
+               ) -> tuple[list[dict[str, str]], int, dict[tuple[str, str], str]]:
+    """One scan of ``views_dir`` (the usual case: one read of every part's keys): quarantine
+    foreign or corrupt parts (:func:`quarantine_foreign_parts`, only when the scan meets one),
+    remove duplicates as :func:`remove_duplicate_views` does and say what is left:
+    ``(quarantine error rows, rows removed, (sample_id, view) -> params_key)``."""
     keys = keys or {}
-    rows = part_keys(views_dir)
+    fast = _read_all_keys(storage.list_files(views_dir))
+    quarantined = [] if fast is not None else quarantine_foreign_parts(views_dir)
+    rows = fast if fast is not None else part_keys(views_dir)
     keeper: dict[tuple[str, str], tuple[Location, int]] = {}
     best_matches: dict[tuple[str, str], bool] = {}
     for f, here in rows:
@@ -189,7 +193,7 @@ def scan_views(views_dir: Location, keys: dict[str, str] | None = None
             storage.write_parquet(storage.read_parquet(f).take(pa.array(keep)), f)
         else:
             storage.delete(f)
-    return removed, have
+    return quarantined, removed, have
 
 
 def write_errors(output: Location, errors: list[dict[str, str]]) -> None:
