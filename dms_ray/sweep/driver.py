@@ -391,6 +391,7 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
     runs = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent_id}'",
                               max_results=10000)
     by_trial = {r.data.tags.get("sweep.trial_id"): r for r in runs}
+    retries = failures.retries  # read the failure log once, not once per trial
     out = []
     for res in grid:
         config = res.config or {}
@@ -422,7 +423,7 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
             run = client.get_run(run.info.run_id)
         metrics = dict(run.data.metrics) if run is not None else {}
         out.append(TrialOutcome(trial_id, str(config.get("backbone", "?")), label, status,
-                                failures.retries.get(trial_id, 0), error,
+                                retries.get(trial_id, 0), error,
                                 run.info.run_id if run is not None else None, metrics))
     return out
 
