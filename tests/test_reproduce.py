@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dms_ray.baselines.warp import fill_from_background, forward_warp, sgm_disparities, splat
+from dms_ray.config import ConfigError
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.data.synthetic_render import disparity_in_view
 from dms_ray.reproduce import (
@@ -140,7 +141,8 @@ def test_seed_statistics_known_answers():
 
 def test_training_jobs_share_the_r_only_run_per_seed():
     cfg = make_config(quick=False, overrides=["backbones=[pasmnet, stereonet]",
-                                              "train_seeds=[0, 1]"])
+                                              "train_seeds=[0, 1]", "generated_rows=[all]",
+                                              "rescale_rows=[all]"])
     jobs = training_jobs(cfg)
     keys = [j.key for j in jobs]
     assert len(keys) == len(set(keys))
@@ -148,6 +150,19 @@ def test_training_jobs_share_the_r_only_run_per_seed():
     # all (x2); once per seed
     # ... and the longer r-only run of the convergence check per backbone and seed
     assert len(jobs) == 2 * (2 * 7 + 2 * 4 + 2)
+    assert cfg.generated_train_views == ("ll", "rr", "c", "t13", "t23", "ll_star", "rr_star")
+    # the page's cut grid: generated views for +ll+rr+c only, rescale rows X=1 and X=2 (the
+    # +ll+rr and +c runs): per backbone r + 3 oracle + 1 generated, plus the longer r-only run
+    cut = make_config(quick=False, overrides=["backbones=[pasmnet, stereonet]",
+                                              "train_seeds=[0, 1]"])
+    cut_jobs = training_jobs(cut)
+    assert len(cut_jobs) == 2 * (2 * 5 + 2)
+    assert {j.views for j in cut_jobs if j.source == "generated"} == {("r", "ll", "rr", "c")}
+    assert cut.generated_train_views == ("ll", "rr", "c")
+    assert [label for label, _ in cut.rescale_table] == [
+        "r (baseline)", "X=1 (s=-1, 2)", "X=2 (s=1/2)"]
+    with pytest.raises(ConfigError, match="unknown row"):
+        make_config(overrides=["generated_rows=[+ll]"])
     assert sum(j.views == ("r",) and not j.steps for j in jobs) == 2 * 2
     assert all(j.source == "none" for j in jobs if j.views == ("r",))
     assert {j.row for j in jobs if j.seed == 0} == {j.row for j in jobs if j.seed == 1}

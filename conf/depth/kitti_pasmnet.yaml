@@ -11,6 +11,8 @@ data:
 model:
   backbone: pasmnet
   max_disp: 192
+loss:
+  kind: pasmnet          # PASMnet's published objective, the DMS minimum replacing its photometric term
 train:
   batch_size: 8
   lr: 1.0e-4

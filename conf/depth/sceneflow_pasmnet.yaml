@@ -14,6 +14,8 @@ data:
 model:
   backbone: pasmnet
   max_disp: 192
+loss:
+  kind: pasmnet          # PASMnet's published objective, the DMS minimum replacing its photometric term
 train:
   max_steps: 100000       # the paper's SceneFlow schedule: 100 k steps
   epochs: 0

@@ -163,10 +163,10 @@ class LossConfig:
     scale_weighting: ``equal`` (Monodepth2: the scales are averaged) or ``halving`` (scale i
         weighted 0.5**i).
     kind: ``dms_min`` (the DMS per-pixel minimum over the views used) or ``pasmnet`` (PASMnet's
-        own published losses on the real right view — photometric with the valid mask,
-        smoothness, PAM photometric / cycle / smoothness — plus, when the batch has further
-        views, the DMS minimum over all of them); ``pasmnet`` needs the pasmnet backbone and
-        ``r`` among the views.
+        own published losses — photometric with the valid mask, smoothness, PAM photometric /
+        cycle / smoothness — where, when the batch has further views, the DMS minimum over all
+        of them replaces the photometric term, so r counts once); ``pasmnet`` needs the
+        pasmnet backbone and ``r`` among the views.
     clamp_disp: pass the network's outputs through a straight-through clamp to
         ``[0, model.max_disp]`` (each scale at its own resolution) before the loss. The networks
         return their published, unclamped output; the clamp is a training-time choice that

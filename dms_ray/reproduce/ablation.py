@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from dms_ray.config import from_dict
-from dms_ray.reproduce.config import ABLATION_ROWS, RESCALE_ROWS, ReproduceConfig
+from dms_ray.reproduce.config import ABLATION_ROWS, ReproduceConfig
 from dms_ray.reproduce.scenes import EvalScene, held_out_scenes
 
 
@@ -52,13 +52,16 @@ def job_for(backbone: str, source: str, views: tuple[str, ...], seed: int = 0,
 def training_jobs(cfg: ReproduceConfig) -> list[TrainJob]:
     """Every distinct run the tables need, once per training seed (the r-only row is shared by
     both view sources), seed-major so that a partial run has whole seeds; each seed ends with
-    its longer r-only runs (``cfg.long_steps``) when the convergence check is on."""
+    its longer r-only runs (``cfg.long_steps``) when the convergence check is on. Generated
+    views train only the rows ``cfg.generated_rows`` names."""
     jobs: list[TrainJob] = []
-    plan = [(bb, ABLATION_ROWS) for bb in cfg.backbones] + [(cfg.x_backbone, RESCALE_ROWS)]
+    plan = [(bb, ABLATION_ROWS) for bb in cfg.backbones] + [(cfg.x_backbone, cfg.rescale_table)]
     for seed in cfg.train_seeds:
         for source in ("oracle", "generated"):
             for bb, rows in plan:
-                for _, views in rows:
+                for label, views in rows:
+                    if source == "generated" and not cfg.on_generated(label):
+                        continue
                     job = job_for(bb, source, views, seed)
                     if job not in jobs:
                         jobs.append(job)

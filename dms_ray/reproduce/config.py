@@ -35,6 +35,7 @@ SECTIONS: dict[str, str] = {
     "verdicts": "## Which of the paper's claims held here",
     "views": "## 1. Generated-view quality (paper Table 2 and its CARLA table)",
     "ablation": "## 2. Views in the loss (paper Table 5)",
+    "ceiling": "## 2b. How far EPE All can move when views help only where r cannot see",
     "rescale": "## 3. Rescale X (paper supplementary)",
     "holes": "## 1b. Generated-view quality where the source cannot see (holes)",
     "sgm": "## 4. SGM vs SGM + DMS (paper Table 6 idea)",
@@ -62,6 +63,11 @@ class ReproduceConfig:
     model: generator, ``tiny`` or a model folder; gen_*: sampler settings (seeded per item).
     backbones: stage-2 networks for the view ablation; rescale_backbone: the one for section 3
         (default: the first).
+    generated_rows: the labels of the rows (of either table, :data:`ABLATION_ROWS` /
+        :data:`RESCALE_ROWS`) also trained on generated views; ``all`` = every row. Every row
+        is trained on oracle views. Only the views these rows use are generated for training.
+    rescale_rows: the rescale-X rows trained (their labels; ``all`` = every row); the r-only
+        row always is. Rows with the views of an ablation row share its runs.
     train_steps, batch_size, lr: stage-2 training (other settings from ``depth_config``).
     train_seeds: every stage-2 row is trained once per seed (default 5); within a backbone
         the runs of one seed share their initial weights and batch order, so rows are compared
@@ -89,6 +95,8 @@ class ReproduceConfig:
     gen_batch: int = 16
     backbones: tuple[str, ...] = ("pasmnet", "stereonet", "gwcnet")
     rescale_backbone: str = ""
+    generated_rows: tuple[str, ...] = ("all",)
+    rescale_rows: tuple[str, ...] = ("all",)
     depth_config: str = "conf/depth/synthetic_tiny.yaml"
     train_steps: int = 250
     batch_size: int = 4
@@ -115,12 +123,34 @@ class ReproduceConfig:
             raise ReproduceError("curve_points and convergence_factor must be >= 0")
         if self.train_steps < 1 or self.gen_steps < 1 or self.workers < 1:
             raise ReproduceError("train_steps, gen_steps and workers must be >= 1")
+        labels = {label for label, _ in ABLATION_ROWS + RESCALE_ROWS} | {"all"}
+        for name in ("generated_rows", "rescale_rows"):
+            if unknown := set(getattr(self, name)) - labels:
+                raise ReproduceError(f"{name}: unknown row(s) {sorted(unknown)}; rows are "
+                                     f"{sorted(labels)}")
         if not 0 <= self.sheet_scene < self.num_eval:
             raise ReproduceError(f"sheet_scene {self.sheet_scene} outside 0..{self.num_eval - 1}")
 
     @property
     def x_backbone(self) -> str:
         return self.rescale_backbone or self.backbones[0]
+
+    @property
+    def rescale_table(self) -> tuple[tuple[str, tuple[str, ...]], ...]:
+        """The rescale-X rows trained: the r-only row and those in ``rescale_rows``."""
+        return tuple(r for i, r in enumerate(RESCALE_ROWS)
+                     if i == 0 or "all" in self.rescale_rows or r[0] in self.rescale_rows)
+
+    def on_generated(self, label: str) -> bool:
+        """Whether the row ``label`` is also trained on generated views."""
+        return "all" in self.generated_rows or label in self.generated_rows
+
+    @property
+    def generated_train_views(self) -> tuple[str, ...]:
+        """The training scenes' views the generated rows use (in :data:`TRAIN_VIEWS` order)."""
+        used = {v for label, views in ABLATION_ROWS + self.rescale_table
+                if self.on_generated(label) for v in views}
+        return tuple(v for v in TRAIN_VIEWS if v in used)
 
     @property
     def long_steps(self) -> int:
@@ -133,14 +163,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"mode": "quick", "num_eval": 4, "num_train_scenes": 12, "gen_steps": 4,
               "backbones": ["stereonet"], "train_steps": 15, "train_seeds": [0],
               "curve_points": 3, "middlebury_repeats": 1},
-    # 85.0 min on an idle 2-core machine with 3 seeds (RESULTS.md records the time each run
-    # took): 96 stage-2 runs at 0.2-0.5 s per step on one thread each, 9 of them the
-    # convergence check's r-only runs at twice the steps. 5 seeds (the default, for the paired
-    # tests' power): 160 runs, about 2.4 h; pasmnet with its own objective (loss.kind=pasmnet)
-    # costs more per step than the DMS minimum alone. gwcnet is the third backbone because it costs 0.3-0.4 s
-    # per step against raft_stereo's 0.67 at these widths. 500 steps for every row would double
-    # the stage-2 time (about 2.7 h here).
-    "full": {"mode": "full"},
+    # The page's run, cut to fit about 100 min on an idle 2-core machine (RESULTS.md records
+    # the time it took). Measured alone, one thread: 0.23 (pasmnet, its own objective),
+    # 0.09 (stereonet), 0.14 (gwcnet) s per step; two workers side by side run about 1.6x
+    # slower each. 5 seeds x (4 oracle rows + the generated +ll+rr+c row) x 3 backbones at
+    # 400 steps, plus the convergence check's r-only runs at 800: 90 runs, about 11 000
+    # worker-seconds (90 min on two workers). Cut from the full grid (all rows on both view
+    # sources, every rescale row: 160 runs, over 3 h): generated views for +ll+rr and +c,
+    # and the rescale rows other than X=1 and X=2, which share the +ll+rr and +c runs. 250
+    # steps was too short: twice the steps lowered the r-only EPE All by 11.7 % (pasmnet) and
+    # 16.4 % (gwcnet) in the last run.
+    "full": {"mode": "full", "train_steps": 400, "generated_rows": ["+ll+rr+c"],
+             "rescale_rows": ["X=1 (s=-1, 2)", "X=2 (s=1/2)"]},
 }
 
 

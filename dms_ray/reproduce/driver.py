@@ -24,8 +24,6 @@ from dms_ray.reproduce.config import (
     ABLATION_ROWS,
     EVAL_VIEWS,
     EXPERIMENT,
-    RESCALE_ROWS,
-    TRAIN_VIEWS,
     WORK_MARKER,
     ReproduceConfig,
     ReproduceError,
@@ -229,19 +227,21 @@ def _generate(pool: Any, cfg: ReproduceConfig, cfg_dict: dict[str, Any], work: P
     views are written. Returns the held-out scenes' views and every run's future."""
     t0 = time.perf_counter()
     eval_tasks = generation_tasks(cfg, [s.sample for s in scenes], EVAL_VIEWS)
-    train_tasks = generation_tasks(cfg, train_samples, TRAIN_VIEWS)
+    train_views = cfg.generated_train_views  # none when no row trains on generated views
+    train_tasks = generation_tasks(cfg, train_samples, train_views) if train_views else []
     eval_futs = [pool.submit(generate_chunk, t) for t in eval_tasks]
     train_futs = [pool.submit(generate_chunk, t) for t in train_tasks]
     early = {j.key: _submit(pool, j, cfg_dict, work) for j in jobs
              if j.source != "generated"}
     generated_train = merge_chunks(train_tasks, [f.result() for f in train_futs])
-    write_view_shards(work / "views", generated_train, cfg)
+    if generated_train:
+        write_view_shards(work / "views", generated_train, cfg)
     late = {j.key: _submit(pool, j, cfg_dict, work) for j in jobs
             if j.source == "generated"}
     generated = merge_chunks(eval_tasks, [f.result() for f in eval_futs])
     rec.seconds["generation"] = time.perf_counter() - t0
     log.info("generated %d views in %.0f s", len(generated) * len(EVAL_VIEWS)
-             + len(generated_train) * len(TRAIN_VIEWS), rec.seconds["generation"])
+             + len(generated_train) * len(train_views), rec.seconds["generation"])
     return generated, {**early, **late}
 
 
@@ -279,7 +279,8 @@ def _plots(cfg: ReproduceConfig, figs: Path, scenes: Sequence[Any],
                                          ("r_hat", "ll", "rr", "c")), figs / "holes.png"),
             "ablation": plot_rows(summ, cfg.backbones, ABLATION_ROWS, figs / "ablation.png"),
             "curves": plot_curves(results, figs / "curves.png", cfg.long_steps),
-            "rescale": plot_rows(summ, [cfg.x_backbone], RESCALE_ROWS, figs / "rescale_x.png"),
+            "rescale": plot_rows(summ, [cfg.x_backbone], cfg.rescale_table,
+                                 figs / "rescale_x.png"),
             "sgm": save_png(disparity_sheet(sheet_scene.sample, {k: v[cfg.sheet_scene] for k, v
                                                                  in sgm_disps.items()},
                                             cfg.sgm_max_disp), figs / "sgm.png"),

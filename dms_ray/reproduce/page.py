@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from dms_ray.reproduce import tables as T
+from dms_ray.reproduce.ceiling import ceiling_claims, ceiling_table
 from dms_ray.reproduce.config import ABLATION_ROWS, RESCALE_ROWS, SECTIONS, ReproduceConfig
 from dms_ray.reproduce.verdicts import RowRuns, all_comparisons, row_runs, summary_lines
 
@@ -115,12 +116,33 @@ def _header(rec: RunRecord) -> list[str]:
         ["generator", f"`{cfg.model}`, {cfg.gen_scheduler} {cfg.gen_steps} steps"],
         ["stage 2", f"{', '.join(cfg.backbones)} (tiny widths), {cfg.train_steps} steps, batch "
                     f"{cfg.batch_size}, lr {cfg.lr:g}, from `{cfg.depth_config}`"],
+        ["grid", grid_text(cfg)],
         ["workers", f"{cfg.workers} processes, 1 torch thread each"],
     ]))
     if rec.failures:
         out += ["**Failed runs** (their cells read –, n counts the runs that finished):", ""]
         out += [f"- {f}" for f in rec.failures] + [""]
     return out
+
+
+def grid_text(cfg: ReproduceConfig) -> str:
+    """Which rows were trained, and what the full grid has that this run cut."""
+    labels = [label.split(" (")[0] for label, _ in ABLATION_ROWS]
+    gen = [label.split(" (")[0] for label, _ in ABLATION_ROWS[1:] + cfg.rescale_table[1:]
+           if cfg.on_generated(label)]
+    gen = list(dict.fromkeys(gen))
+    cut_x = [label.split(" (")[0] for label, _ in RESCALE_ROWS if (label, _) not in
+             cfg.rescale_table]
+    text = (f"Table 5 rows {', '.join(labels)} on oracle views for every backbone; on generated "
+            f"views: {', '.join(gen) or 'none'}; rescale rows ({cfg.x_backbone}): "
+            f"{', '.join(label.split(' (')[0] for label, _ in cfg.rescale_table[1:])}")
+    if cut_x or "all" not in cfg.generated_rows:
+        text += (" (cut from the full grid to fit the time: "
+                 + "; ".join(filter(None, [
+                     f"rescale rows {', '.join(cut_x)}" if cut_x else "",
+                     "generated views for the other rows"
+                     if "all" not in cfg.generated_rows else ""])) + ")")
+    return text
 
 
 STATS_NOTE = (
@@ -145,7 +167,8 @@ def _claims(cfg: ReproduceConfig, sec: Sections, runs: RowRuns) -> list[str]:
     out += ["### Every claim", ""]
     claims = (views_claims(sec.views) + T.holes_claims(sec.holes)
               + T.trend_claims(runs, cfg.backbones, ABLATION_ROWS, "views are added")
-              + T.trend_claims(runs, [cfg.x_backbone], RESCALE_ROWS,
+              + ceiling_claims(sec.results, runs, cfg.backbones)
+              + T.trend_claims(runs, [cfg.x_backbone], cfg.rescale_table,
                                "views at s = 1/X are added")
               + T.convergence_claims(sec.results, cfg.backbones, cfg.train_steps,
                                      cfg.long_steps, runs)
@@ -222,16 +245,33 @@ def _ablation(cfg: ReproduceConfig, runs: RowRuns, plots: dict[str, str]) -> lis
     return out
 
 
+def _ceiling(cfg: ReproduceConfig, sec: Sections, runs: RowRuns) -> list[str]:
+    """Section 2b: the ceiling on the EPE All change (``dms_ray.reproduce.ceiling``)."""
+    out = [SECTIONS["ceiling"], ""]
+    out.append("The extra views enter the loss only where the per-pixel minimum prefers them: "
+               "at pixels r does not see (occluded or out of frame). If they made those pixels "
+               "as accurate as the visible ones and changed nothing else, EPE All would fall "
+               "by the ceiling = (E_hidden − EPE_visible · N_hidden) / (EPE All · N_all), "
+               "hidden = occluded ∪ out of frame, E_hidden their summed error, measured on each "
+               "backbone's r-only runs (mean over seeds). For the paper (no pixel counts) the "
+               "ratio column is EPE Occ / EPE All, and the last column is the share of the "
+               "EPE All error the occluded pixels would have to carry for its EPE Occ change "
+               "alone to explain its EPE All change (ΔAll / ΔOcc).")
+    out.append("")
+    out.append(ceiling_table(sec.results, runs, cfg.backbones))
+    return out
+
+
 def _rescale(cfg: ReproduceConfig, runs: RowRuns, plots: dict[str, str]) -> list[str]:
     """Section 3: stage 2 with views at s = 1/X added."""
     out = [SECTIONS["rescale"], ""]
-    out.append(T.trend_table(runs, [cfg.x_backbone], RESCALE_ROWS, T.rescale_columns()))
+    out.append(T.trend_table(runs, [cfg.x_backbone], cfg.rescale_table, T.rescale_columns()))
     out.append("The paper's column is its KITTI 2015 val table (PASMnet; its >3px columns are "
                "D1 there).")
     out.append("")
     for src in ("oracle", "generated"):
         out += [f"**{cfg.x_backbone} · {src}** (mean ± std over seeds)", "",
-                T.runs_table(runs, cfg.x_backbone, src, RESCALE_ROWS)]
+                T.runs_table(runs, cfg.x_backbone, src, cfg.rescale_table)]
     out += [f"![rescale X]({plots['rescale']})", ""]
     return out
 
@@ -317,6 +357,7 @@ def render_page(rec: RunRecord, sec: Sections, plots: dict[str, str]) -> str:
     out += _claims(cfg, sec, runs)
     out += _views_and_holes(sec, plots)
     out += _ablation(cfg, runs, plots)
+    out += _ceiling(cfg, sec, runs)
     out += _rescale(cfg, runs, plots)
     out += _sgm_and_middlebury(cfg, sec, plots)
     out += _notes(cfg)

@@ -14,6 +14,7 @@ from dms_ray.reproduce.stats import NOISE, Difference, Summary, mde_text, verdic
 from dms_ray.reproduce.verdicts import EPE, HEADERS, RowRuns, cell_verdict, row_runs
 
 Rows = Sequence[tuple[str, tuple[str, ...]]]
+NOT_RUN = "not run"
 
 
 def num(v: float | None, digits: int = 2) -> str:
@@ -41,9 +42,12 @@ def _row(backbone: str, source: str, views: tuple[str, ...], steps: int = 0) -> 
 
 
 def runs_table(runs: RowRuns, backbone: str, source: str, rows: Rows) -> str:
-    """One backbone and view source: mean ± std over seeds, n, per metric."""
+    """One backbone and view source: mean ± std over seeds, n, per metric (rows not run left
+    out)."""
     body = []
     for label, views in rows:
+        if not runs.has(_row(backbone, source, views)):
+            continue
         cells = [runs.summary(_row(backbone, source, views), m) for m in METRICS]
         body.append([label, str(max(c.n for c in cells)),
                      *[c.text(3 if m.startswith("epe") else 2) for c, m in zip(cells, METRICS)]])
@@ -58,7 +62,8 @@ def change_cell(d: Difference) -> str:
 def trend_table(runs: RowRuns, backbones: Sequence[str], rows: Rows,
                 paper_columns: dict[str, Any]) -> str:
     """Relative change of each added-views row against the r-only row, ours per backbone and
-    view source (with the paired seed verdict), the paper's per dataset, in one table."""
+    view source (with the paired seed verdict; "not run" where the grid left it out), the
+    paper's per dataset, in one table."""
     cols = [(bb, src) for bb in backbones for src in ("oracle", "generated")]
     header = ["row", "metric", *[f"ours {bb} · {src}" for bb, src in cols], *paper_columns]
     body = []
@@ -66,7 +71,7 @@ def trend_table(runs: RowRuns, backbones: Sequence[str], rows: Rows,
     for label, views in rows[1:]:
         for m in EPE:
             cells = [change_cell(runs.compare(_row(bb, src, base_views), _row(bb, src, views), m))
-                     for bb, src in cols]
+                     if runs.has(_row(bb, src, views)) else NOT_RUN for bb, src in cols]
             theirs = [paper.pct(fn(label, m)) for fn in paper_columns.values()]
             body.append([label, HEADERS[m], *cells, *theirs])
     return table(header, body)
@@ -83,11 +88,15 @@ def trend_claims(runs: RowRuns, backbones: Sequence[str], rows: Rows, what: str)
                 base_row = _row(bb, src, base_views)
                 groups: dict[str, list[str]] = {}
                 for label, views in rows[1:]:
+                    if not runs.has(_row(bb, src, views)):
+                        continue
                     d = runs.compare(base_row, _row(bb, src, views), m)
                     kind = verdict_kind(d)
                     extra = f" ({mde_text(d)})" if kind == NOISE else ""
                     groups.setdefault(kind, []).append(
                         f"{label.split(' (')[0]} {paper.pct(d.relative)}{extra}")
+                if not groups:
+                    continue
                 parts = "; ".join(f"{k} for {', '.join(v)}" for k, v in groups.items())
                 lines.append(f"{src} views, {bb}: {HEADERS[m]} falls when {what}: {parts} "
                              f"(paired over n = {runs.summary(base_row, m).n} seeds)")
@@ -118,6 +127,9 @@ def table6_rows(runs: RowRuns, backbones: Sequence[str], rows: Rows) -> str:
         base = runs.summary(base_row, "px3_all")
         cells = []
         for src in ("oracle", "generated"):
+            if not runs.has(_row(bb, src, full_views)):
+                cells.append(NOT_RUN)
+                continue
             row = runs.summary(_row(bb, src, full_views), "px3_all")
             d = runs.compare(base_row, _row(bb, src, full_views), "px3_all")
             cells.append(f"{base.text(2)} → {row.text(2)}: {change_cell(d)}")

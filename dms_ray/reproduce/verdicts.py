@@ -47,6 +47,10 @@ class RowRuns:
     seeds: dict[str, dict[str, dict[int, float]]]
     summ: dict[str, dict[str, Summary]]
 
+    def has(self, row: str) -> bool:
+        """Whether ``row`` has a finished run (rows a cut grid leaves out have none)."""
+        return row in self.seeds
+
     def summary(self, row: str, metric: str) -> Summary:
         return self.summ.get(row, {}).get(metric, _EMPTY)
 
@@ -111,15 +115,17 @@ class Comparison:
 
 def trend_comparisons(runs: RowRuns, backbones: Sequence[str], rows: Rows, section: str,
                       metrics: Sequence[str] = EPE) -> list[Comparison]:
-    """Each added-views row against the r-only row, per view source, backbone and metric."""
+    """Each added-views row against the r-only row, per view source, backbone and metric
+    (rows with no finished run, e.g. those a cut grid leaves out, are not compared)."""
     out = []
     base_views = rows[0][1]
     for label, views in rows[1:]:
         for m in metrics:
             for src in ("oracle", "generated"):
                 for bb in backbones:
-                    d = runs.compare(job_for(bb, src, base_views).row,
-                                     job_for(bb, src, views).row, m)
+                    if not runs.has(row := job_for(bb, src, views).row):
+                        continue
+                    d = runs.compare(job_for(bb, src, base_views).row, row, m)
                     out.append(Comparison(section, label.split(" (")[0], m, bb, src, d))
     return out
 

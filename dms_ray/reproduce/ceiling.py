@@ -1,0 +1,125 @@
+"""How far EPE All can move when the extra views help only where the source cannot see.
+
+The DMS views supervise the pixels the right view does not see (occluded or out of frame,
+the paper's Sec. 3): the per-pixel minimum picks another view only there. If training with
+them made the occluded pixels exactly as accurate as the visible ones and changed nothing
+else, EPE All would fall by
+
+    ceiling = (E_hidden − EPE_visible · N_hidden) / (EPE All · N_all)
+
+of the r-only run's EPE All, where hidden = occluded ∪ out of frame (disjoint masks here,
+``dms_ray.data.synthetic.masks_for``), E_hidden = EPE Occ · N_occ + EPE Oof · N_oof and
+EPE_visible is the mean over the other pixels. ``share`` = E_hidden / (EPE All · N_all) is the
+hidden pixels' part of the error.
+The paper's side has no pixel counts; what its Table 5 does give is ΔAll / ΔOcc (relative
+changes): the share of the EPE All error the occluded pixels would have to carry for the
+change in EPE Occ alone to explain the change in EPE All. These are measurements of the run's own r-only
+rows, a bound on what the views could buy on this data, not a claim about KITTI.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from dms_ray.reproduce import paper
+from dms_ray.reproduce.ablation import job_for
+from dms_ray.reproduce.config import ABLATION_ROWS
+from dms_ray.reproduce.verdicts import RowRuns
+
+
+def _mean(values: Sequence[float]) -> float:
+    vals = [v for v in values if math.isfinite(v)]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def baseline_shares(results: Mapping[str, Mapping[str, Any]], backbone: str
+                    ) -> dict[str, float]:
+    """Mean over the seeds of the r-only runs of ``backbone`` (NaN when it has none):
+    ``occ_pct`` / ``oof_pct`` (pixels), ``ratio`` (EPE of the hidden pixels / EPE All),
+    ``share`` and ``ceiling`` (module docstring)."""
+    row = job_for(backbone, "oracle", ABLATION_ROWS[0][1]).row
+    per_run = []
+    for r in results.values():
+        m = r.get("metrics")
+        if r.get("row") != row or not m or not m.get("n_all") or not m.get("epe_all"):
+            continue
+        total = m["epe_all"] * m["n_all"]
+        n_hidden = m["n_occ"] + m["n_oof"]
+        e_hidden = m["epe_occ"] * m["n_occ"] + m["epe_oof"] * m["n_oof"]
+        visible = (total - e_hidden) / (m["n_all"] - n_hidden)
+        per_run.append({
+            "occ_pct": 100 * m["n_occ"] / m["n_all"], "oof_pct": 100 * m["n_oof"] / m["n_all"],
+            "ratio": e_hidden / n_hidden / m["epe_all"], "share": e_hidden / total,
+            "ceiling": (e_hidden - visible * n_hidden) / total})
+    keys = ("occ_pct", "oof_pct", "ratio", "share", "ceiling")
+    return {k: _mean([p[k] for p in per_run]) for k in keys}
+
+
+def ceiling_table(results: Mapping[str, Mapping[str, Any]], runs: RowRuns,
+                  backbones: Sequence[str]) -> str:
+    """Per backbone, this run's r-only shares and ceiling beside the observed change with every
+    view (oracle and generated), then the paper's Table 5 datasets."""
+    from dms_ray.reproduce.tables import NOT_RUN, num, table
+
+    base_views, full_label, full_views = ABLATION_ROWS[0][1], *ABLATION_ROWS[-1]
+    body = []
+    for bb in backbones:
+        s = baseline_shares(results, bb)
+        changes, needed = [], math.nan
+        for src in ("oracle", "generated"):
+            row = job_for(bb, src, full_views).row
+            if not runs.has(row):
+                changes.append(NOT_RUN)
+                continue
+            d_all = runs.compare(job_for(bb, src, base_views).row, row, "epe_all")
+            d_occ = runs.compare(job_for(bb, src, base_views).row, row, "epe_occ")
+            changes.append(f"{paper.pct(d_all.relative)} / {paper.pct(d_occ.relative)}")
+            if src == "oracle" and d_occ.relative:
+                needed = d_all.relative / d_occ.relative
+        body.append([f"ours {bb}", f"{num(s['occ_pct'], 1)} / {num(s['oof_pct'], 1)}",
+                     num(s["ratio"]), paper.pct(s["share"]).lstrip("+"),
+                     paper.pct(-s["ceiling"]), *changes, paper.pct(needed).lstrip("+")])
+    for ds, rows in paper.TABLE5.items():
+        d_all = paper.table5_change(ds, full_label, "epe_all")
+        d_occ = paper.table5_change(ds, full_label, "epe_occ")
+        ratio = rows[ABLATION_ROWS[0][0]][1] / rows[ABLATION_ROWS[0][0]][0]  # EPE Occ / All
+        needed = d_all / d_occ if d_occ else math.nan
+        body.append([f"paper PASMnet {ds}", "–", num(ratio), "–", "–",
+                     f"{paper.pct(d_all)} / {paper.pct(d_occ)}", "–",
+                     paper.pct(needed).lstrip("+")])
+    return table(["r-only", "Occ / Oof pixels %", "EPE hidden / EPE All",
+                  "hidden share of the EPE All error", "ceiling on the EPE All change",
+                  f"observed r → {full_label}, EPE All / Occ (oracle)", "(generated)",
+                  "ΔAll / ΔOcc (oracle): the Occ share the change needs if only Occ changed"],
+                 body)
+
+
+def ceiling_claims(results: Mapping[str, Mapping[str, Any]], runs: RowRuns,
+                   backbones: Sequence[str]) -> list[str]:
+    """One line per backbone: the ceiling against the paper's headline EPE All change."""
+    full_label = ABLATION_ROWS[-1][0]
+    theirs = {ds: paper.table5_change(ds, full_label, "epe_all") for ds in paper.TABLE5}
+    lines = []
+    for bb in backbones:
+        s = baseline_shares(results, bb)
+        if not math.isfinite(s["ceiling"]):
+            continue
+        lines.append(
+            f"{bb}: the pixels r cannot see (occluded {s['occ_pct']:.1f} % + out of frame "
+            f"{s['oof_pct']:.1f} %) carry {100 * s['share']:.1f} % of the r-only EPE All error "
+            f"(their EPE is {s['ratio']:.2f}× EPE All); views that made them as accurate as the visible "
+            f"pixels, and changed nothing else, would move EPE All by at most "
+            f"{paper.pct(-s['ceiling'])}; of the paper's {full_label} EPE All changes, "
+            + _against(theirs, s["ceiling"]))
+    return lines
+
+
+def _against(theirs: Mapping[str, float], ceiling: float) -> str:
+    """Which of the paper's changes lie beyond ``ceiling`` (a fraction, > 0 = a fall)."""
+    beyond = [f"{ds} {paper.pct(v)}" for ds, v in theirs.items() if -v > ceiling]
+    within = [f"{ds} {paper.pct(v)}" for ds, v in theirs.items() if -v <= ceiling]
+    parts = ([f"{', '.join(beyond)} lie beyond that ceiling"] if beyond else []) + (
+        [f"{', '.join(within)} within it"] if within else [])
+    return "; ".join(parts)
