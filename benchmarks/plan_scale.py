@@ -3,15 +3,17 @@
     .venv/bin/python benchmarks/plan_scale.py [--sizes 10000,100000,1000000] [--batch-size 4]
 
 "Planning" is everything the driver does before the first unit can be generated, without Ray
-and without generating: listing the input shards (``list_shard_input``: ids, sources, id checks,
-duplicates), resume against an output folder that already holds half the views (the quarantine
-check, the duplicate clean-up and what is on disk (``scan_views``), ``plan_work``), and building the units and
-their Ray Data rows (``work_units``, ``unit_rows``). Each size is prepared in one process (shards
-of 5 000 rows with empty image bytes, and view parts of ``batch_size`` samples x 2 views, as
-the job writes them) and planned in a fresh one, whose peak RSS (``ru_maxrss``) is reported, so
-the figures hold only the planning. The table goes to ``docs/SCALING.md`` (section
-``plan_scale``) unless ``--no-report``. Goal on a 2-core machine: 10^6 in <= 30 s and <= 2 GB,
-growing linearly.
+and without generating: listing the input shards (``list_shard_input``: ids, sources, id
+checks, duplicates), resume against an output folder that already holds half the views (the
+quarantine check, the duplicate clean-up and what is on disk (``scan_views``), ``plan_work``),
+and building the units and their Ray Data rows (``work_units``, ``unit_rows``). Resume is timed
+twice: the first scan of a folder with no key index (every part read; it writes the index) and
+the usual case, a folder whose last scan (the earlier job's final count) wrote the index (no
+part read). Each size is prepared in one process (shards of 5 000 rows with empty image bytes,
+and view parts of ``batch_size`` samples x 2 views, as the job writes them) and planned in a
+fresh one, whose peak RSS (``ru_maxrss``) is reported, so the figures hold only the planning.
+The table goes to ``docs/SCALING.md`` (section ``plan_scale``) unless ``--no-report``. Goal on
+a 2-core machine: 10^6 in <= 30 s and <= 2 GB, growing linearly.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 VIEWS = ("ll", "rr")
 ROWS_PER_SHARD = 5000
@@ -70,20 +73,31 @@ def plan(folder: Path, batch_size: int) -> dict[str, float]:
 
     out, views = folder / "out", folder / "out" / "views"
     keys = {"ll": "key-ll", "rr": "key-rr"}
-    t = [time.perf_counter()]
+    t0 = time.perf_counter()
     sources, ids, errors = list_shard_input(folder / "shards")
-    t.append(time.perf_counter())
-    _, _, have = scan_views(views, keys)  # as the job does: one scan
-    todo = plan_work(ids, keys, have, False, out).todo
-    t.append(time.perf_counter())
+    list_s = time.perf_counter() - t0
+
+    def resume() -> tuple[float, Any]:
+        t = time.perf_counter()
+        _, _, have = scan_views(views, keys)  # as the job does: one scan
+        todo = plan_work(ids, keys, have, False, out).todo
+        return time.perf_counter() - t, todo
+
+    no_index_s, todo = resume()  # no index yet: every part is read (and the index written)
+    n_todo = len(todo)
+    del todo
+    index_s, todo = resume()  # the usual case: the index of the earlier job's final count
+    t = time.perf_counter()
     units = work_units(list(todo), batch_size)
     rows = unit_rows(units, todo, {s: sources[s] for s in todo})
-    t.append(time.perf_counter())
+    units_s = time.perf_counter() - t
     assert len(ids) == len(sources) and not errors and len(todo) == len(ids) - len(ids) // 2
+    assert len(todo) == n_todo
     return {"samples": len(ids), "todo": len(todo), "units": len(rows),
-            "parts_on_disk": sum(1 for _ in views.glob("*.parquet")),
-            "list_s": t[1] - t[0], "resume_s": t[2] - t[1], "units_s": t[3] - t[2],
-            "total_s": t[3] - t[0],
+            "parts_on_disk": sum(not p.name.startswith(".") for p in views.glob("*.parquet")),
+            "list_s": list_s, "resume_s": no_index_s, "resume_index_s": index_s,
+            "units_s": units_s, "total_s": list_s + index_s + units_s,
+            "total_no_index_s": list_s + no_index_s + units_s,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -117,8 +131,9 @@ def main() -> None:
         r = run_size(n, args.batch_size)
         rows.append(r)
         print(f"{n:>9,} samples ({r['parts_on_disk']:,} parts on disk): list {r['list_s']:.1f} s, "
-              f"resume {r['resume_s']:.1f} s, units {r['units_s']:.1f} s, total "
-              f"{r['total_s']:.1f} s, peak {r['peak_rss_mb']:.0f} MB", flush=True)
+              f"resume {r['resume_s']:.1f} s (with the key index {r['resume_index_s']:.1f} s), "
+              f"units {r['units_s']:.1f} s, total {r['total_s']:.1f} s (no index "
+              f"{r['total_no_index_s']:.1f} s), peak {r['peak_rss_mb']:.0f} MB", flush=True)
     if not args.no_report:
         report(rows, args.batch_size)
 
@@ -128,12 +143,18 @@ def report(rows: list[dict[str, float]], batch_size: int) -> None:
     from report import update_section
 
     lines = [f"Units of {batch_size} samples; the output already holds half the views (2 views per "
-             f"sample, one part per unit, as the job writes them).", "",
-             "| samples | parts on disk | list | resume | units | total | per 10^5 samples | peak RSS |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"sample, one part per unit, as the job writes them). Resume: with the key index "
+             f"the earlier job's final count wrote (the usual case: no part is read), and the "
+             f"first scan of a folder without one (every part read). Total = list + resume "
+             f"with the index + units; peak RSS of the process that ran both.", "",
+             "| samples | parts on disk | list | resume, index | resume, no index | units | "
+             "total | total, no index | per 10^5 samples | peak RSS |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['samples']:,} | {r['parts_on_disk']:,} | {r['list_s']:.1f} s | "
-                     f"{r['resume_s']:.1f} s | {r['units_s']:.1f} s | **{r['total_s']:.1f} s** | "
+                     f"{r['resume_index_s']:.1f} s | {r['resume_s']:.1f} s | "
+                     f"{r['units_s']:.1f} s | **{r['total_s']:.1f} s** | "
+                     f"{r['total_no_index_s']:.1f} s | "
                      f"{r['total_s'] / r['samples'] * 1e5:.1f} s | {r['peak_rss_mb']:.0f} MB |")
     page = Path(__file__).resolve().parents[1] / "docs" / "SCALING.md"
     print(update_section("plan_scale", "Planning at scale (benchmarks/plan_scale.py)",

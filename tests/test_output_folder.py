@@ -94,3 +94,45 @@ def test_the_planning_scan_quarantines_before_it_counts(tmp_path):
     assert (out / QUARANTINE / "part-bad.parquet").is_file()
     assert removed == 1 and have == {("s1", "ll"): "new", ("s2", "ll"): "new"}
     assert scan_views(out / "views", {"ll": "new"}) == ([], 0, have)  # one clean scan now
+
+
+def test_the_key_index_lets_a_scan_read_only_the_parts_written_since(tmp_path, monkeypatch):
+    from dms_ray.data import storage
+    from dms_ray.generate import outputs
+    from dms_ray.generate.outputs import INDEX_NAME, scan_views
+
+    views = tmp_path / "views"
+    for i in range(5):
+        write_part(views, [_row(f"s{i}", "ll"), _row(f"s{i}", "rr")])
+    first = scan_views(views, {"ll": "k", "rr": "k"})
+    assert (views / INDEX_NAME).is_file() and len(storage.list_files(views)) == 5  # hidden
+    read: list[list[str]] = []
+    real = outputs._read_all_keys
+    monkeypatch.setattr(outputs, "_read_all_keys",
+                        lambda files: read.append([p.name for p in files]) or real(files))
+    assert scan_views(views, {"ll": "k", "rr": "k"}) == first and read == [[]]
+    new = write_part(views, [_row("s9", "ll")])
+    quarantined, removed, have = scan_views(views, {"ll": "k"})
+    assert read[-1] == [new.name] and not quarantined and not removed
+    assert have == {**first[2], ("s9", "ll"): "k"}
+    # a part replaced under its own name (here: other rows) no longer matches its stamp
+    pq.write_table(pa.Table.from_pylist([_row("s7", "ll")], schema=pq.read_schema(new)), new)
+    assert scan_views(views, {"ll": "k"})[2] == {**first[2], ("s7", "ll"): "k"}
+    assert read[-1] == [new.name]
+    # a corrupt index is no index: every part is read, the answer is the same
+    (views / INDEX_NAME).write_bytes(b"not parquet")
+    assert scan_views(views, {"ll": "k"})[2] == {**first[2], ("s7", "ll"): "k"}
+    assert len(read[-1]) == 6
+
+
+def test_the_key_index_follows_the_duplicate_cleanup(tmp_path):
+    from dms_ray.generate.outputs import scan_views
+
+    views = tmp_path / "views"
+    write_part(views, [_row("s1", "ll", "old"), _row("s2", "ll", "new")])
+    write_part(views, [_row("s1", "ll", "new")])
+    assert scan_views(views, {"ll": "new"})[1] == 1  # the old s1 row is removed from its part
+    # the rewritten part is read again next time, not taken from the index
+    assert scan_views(views, {"ll": "new"}) == (
+        [], 0, {("s1", "ll"): "new", ("s2", "ll"): "new"})
+    assert views_on_disk(views) == {("s1", "ll"): ["new"], ("s2", "ll"): ["new"]}

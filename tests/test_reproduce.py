@@ -353,6 +353,19 @@ def test_reproduce_quick_end_to_end(tmp_path, mlflow_uri):
     runs = mlflow.MlflowClient(mlflow_uri).search_runs(
         [mlflow.MlflowClient(mlflow_uri).get_experiment_by_name(EXPERIMENT).experiment_id])
     assert len(runs) == 1 and "views/c/dms_psnr" in runs[0].data.metrics
+    # the page again from results.json (no run), with the README's summary between its markers
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- reproduce-summary:start -->\nold\n"
+                      "<!-- reproduce-summary:end -->\nrest\n")
+    (out / "RESULTS.md").unlink()
+    assert reproduce_main(["--page-only", "--output", str(out), "--readme", str(readme)]) == 0
+    again = (out / "RESULTS.md").read_text()
+    assert again.split(SECTIONS["verdicts"])[1] == page.split(SECTIONS["verdicts"])[1]
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("<!-- reproduce-summary:end -->\nrest\n")
+    assert "\nold\n" not in text and "Stage 2 at small scale (stereonet; 1 seeds" in text
+    readme.write_text("no markers")
+    assert reproduce_main(["--page-only", "--output", str(out), "--readme", str(readme)]) == 2
 
 
 def test_missing_model_is_a_clear_error_before_any_work(tmp_path, capsys):

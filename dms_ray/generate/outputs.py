@@ -92,7 +92,11 @@ def _read_all_keys(files: list[Location]) -> PartKeys | None:
 def part_keys(views_dir: Location) -> PartKeys:
     """Each part of ``views_dir`` (in name order) with its ``((sample_id, view), params_key)``
     rows, in order. Run :func:`quarantine_foreign_parts` first: an unreadable part raises."""
-    files = storage.list_files(views_dir)
+    return part_keys_of(storage.list_files(views_dir))
+
+
+def part_keys_of(files: list[Location]) -> PartKeys:
+    """:func:`part_keys` of the given parts (one scan; file by file when it fails)."""
     fast = _read_all_keys(files)
     if fast is not None:
         return fast
@@ -164,14 +168,27 @@ def remove_duplicate_views(views_dir: Location, keys: dict[str, str] | None = No
 
 def scan_views(views_dir: Location, keys: dict[str, str] | None = None
                ) -> tuple[list[dict[str, str]], int, dict[tuple[str, str], str]]:
-    """One scan of ``views_dir`` (the usual case: one read of every part's keys): quarantine
-    foreign or corrupt parts (:func:`quarantine_foreign_parts`, only when the scan meets one),
-    remove duplicates as :func:`remove_duplicate_views` does and say what is left:
-    ``(quarantine error rows, rows removed, (sample_id, view) -> params_key)``."""
+    """One scan of ``views_dir``: quarantine foreign or corrupt parts
+    (:func:`quarantine_foreign_parts`, only when the scan meets one), remove duplicates as
+    :func:`remove_duplicate_views` does and say what is left:
+    ``(quarantine error rows, rows removed, (sample_id, view) -> params_key)``.
+
+    The parts' keys come from the key index (:data:`INDEX_NAME`) where it still describes a
+    part (same name, size and modification time), and from one read of the other parts; the
+    index is then written again for what is on disk. Call it holding the folder's lease."""
     keys = keys or {}
-    fast = _read_all_keys(storage.list_files(views_dir))
-    quarantined = [] if fast is not None else quarantine_foreign_parts(views_dir)
-    rows = fast if fast is not None else part_keys(views_dir)
+    infos = _part_infos(views_dir)
+    cached = _read_index(views_dir, infos)
+    new = [f for f, base, _ in infos if base not in cached]
+    fresh = _read_all_keys(new)
+    quarantined: list[dict[str, str]] = []
+    if fresh is None:  # a part the fast read cannot take: sort them out, then read the rest
+        quarantined = quarantine_foreign_parts(views_dir)
+        infos = _part_infos(views_dir)
+        cached = {b: r for b, r in cached.items() if b in {i[1] for i in infos}}
+        fresh = part_keys_of([f for f, base, _ in infos if base not in cached])
+    read = {storage.name(f): here for f, here in fresh}
+    rows: PartKeys = [(f, cached[base] if base in cached else read[base]) for f, base, _ in infos]
     keeper: dict[tuple[str, str], tuple[Location, int]] = {}
     best_matches: dict[tuple[str, str], bool] = {}
     for f, here in rows:
@@ -183,17 +200,78 @@ def scan_views(views_dir: Location, keys: dict[str, str] | None = None
                 best_matches[pair] = matches
     removed = 0
     have: dict[tuple[str, str], str] = {}
+    rewritten: set[str] = set()
     for f, here in rows:
         keep = [i for i, (pair, _) in enumerate(here) if keeper[pair] == (f, i)]
         have.update(here[i] for i in keep)
         if len(keep) == len(here):
             continue
         removed += len(here) - len(keep)
+        rewritten.add(storage.name(f))
         if keep:
             storage.write_parquet(storage.read_parquet(f).take(pa.array(keep)), f)
         else:
             storage.delete(f)
+    if new or rewritten or quarantined or len(cached) != len(infos):
+        _write_index(views_dir, [(base, stamp, here) for (_, base, stamp), (_, here)
+                                 in zip(infos, rows) if base not in rewritten])
     return quarantined, removed, have
+
+
+# --------------------------------------------------------------------------------------------
+# the key index: what each part holds, so that planning reads only the parts written since
+# --------------------------------------------------------------------------------------------
+
+#: ``views/.keys-index.parquet``: one row per view row of every part at the last scan, with
+#: the part's name, size and modification time. Hidden (a leading dot): listings
+#: (:func:`dms_ray.data.storage.list_files`), pyarrow datasets and Ray Data skip it.
+INDEX_NAME = ".keys-index.parquet"
+INDEX_SCHEMA = pa.schema([("part", pa.string()), ("size", pa.int64()), ("mtime_ns", pa.int64()),
+                          *[(c, pa.string()) for c in KEY_COLUMNS]])
+Stamp = tuple[int, int]  # (size in bytes, modification time in ns; 0 where the store has none)
+
+
+def _part_infos(views_dir: Location) -> list[tuple[Location, str, Stamp]]:
+    """(part, its name, its stamp) of every part, in name order, from one listing (on an
+    object store the LIST response carries size and time: no request per part)."""
+    import pyarrow.fs as pafs
+
+    fs, path = storage.resolve(views_dir)
+    infos = fs.get_file_info(pafs.FileSelector(path, allow_not_found=True))
+    parts = sorted((i.base_name, (int(i.size or 0), int(i.mtime_ns or 0))) for i in infos
+                   if i.type == pafs.FileType.File and i.base_name.endswith(".parquet")
+                   and not i.base_name.startswith("."))
+    return [(storage.join(views_dir, base), base, stamp) for base, stamp in parts]
+
+
+def _read_index(views_dir: Location, infos: list[tuple[Location, str, Stamp]]
+                ) -> dict[str, list[tuple[tuple[str, str], str]]]:
+    """part name -> its rows, for the parts whose stamp the index still has; empty when there
+    is no index or it cannot be read (then every part is read)."""
+    try:
+        t = storage.read_parquet(storage.join(views_dir, INDEX_NAME))
+    except (FileNotFoundError, pa.ArrowException, OSError):
+        return {}
+    if not t.schema.equals(INDEX_SCHEMA):
+        return {}
+    stamps = {base: stamp for _, base, stamp in infos}
+    out: dict[str, list[tuple[tuple[str, str], str]]] = {}
+    for part, size, mtime, sid, view, key in zip(*(t.column(c).to_pylist()
+                                                    for c in INDEX_SCHEMA.names)):
+        if stamps.get(part) == (size, mtime):
+            out.setdefault(part, []).append(((sid, view), key))
+    return out
+
+
+def _write_index(views_dir: Location,
+                 parts: list[tuple[str, Stamp, list[tuple[tuple[str, str], str]]]]) -> None:
+    """The index of ``parts`` (name, stamp, rows), written whole."""
+    cols: dict[str, list[Any]] = {c: [] for c in INDEX_SCHEMA.names}
+    for base, (size, mtime), here in parts:
+        for (sid, view), key in here:
+            for c, v in zip(INDEX_SCHEMA.names, (base, size, mtime, sid, view, key)):
+                cols[c].append(v)
+    storage.write_parquet(pa.table(cols, schema=INDEX_SCHEMA), storage.join(views_dir, INDEX_NAME))
 
 
 def write_errors(output: Location, errors: list[dict[str, str]]) -> None:

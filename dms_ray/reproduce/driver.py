@@ -411,9 +411,50 @@ def build_parser():
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run in the same --work folder: its finished "
                         "stage-2 runs are reused when the settings are the same")
+    p.add_argument("--page-only", action="store_true",
+                   help="no run: write OUTPUT/RESULTS.md again from OUTPUT/results/results.json "
+                        "(after a change to the page or the statistics)")
+    p.add_argument("--readme", help="also write the summary of the verdicts into this file "
+                                    "(e.g. README.md) between its reproduce summary markers")
     p.add_argument("--tracking-uri", help="MLflow URI (default: sqlite under ./runs)")
     p.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
     return p, flags
+
+
+def write_page_again(output: str | Path, readme: str | Path | None = None) -> Path:
+    """``OUTPUT/RESULTS.md`` from ``OUTPUT/results/results.json`` (no run), and with ``readme``
+    the verdict summary (:func:`~dms_ray.reproduce.verdicts.readme_summary`) into that file."""
+    from dms_ray.reproduce.page import page_from_numbers
+
+    output = Path(output)
+    json_path = output / "results" / "results.json"
+    if not json_path.is_file():
+        raise ReproduceError(f"{json_path}: no results.json to write the page from (run the "
+                             "command without --page-only first)")
+    numbers = json.loads(json_path.read_text())
+    md_path = output / "RESULTS.md"
+    atomic_write_bytes(md_path, page_from_numbers(numbers).encode())
+    if readme:
+        update_readme(readme, numbers)
+    return md_path
+
+
+README_MARKERS = ("<!-- reproduce-summary:start -->", "<!-- reproduce-summary:end -->")
+
+
+def update_readme(readme: str | Path, numbers: dict[str, Any]) -> None:
+    """Replace the text between :data:`README_MARKERS` in ``readme`` with the verdict summary
+    of ``numbers`` (``results.json``); an error when the markers are missing."""
+    from dms_ray.reproduce.verdicts import readme_summary
+
+    path = Path(readme)
+    text = path.read_text()
+    start, end = README_MARKERS
+    if start not in text or end not in text.split(start, 1)[1]:
+        raise ReproduceError(f"{path}: no {start} ... {end} section to write the summary into")
+    head, rest = text.split(start, 1)
+    tail = rest.split(end, 1)[1]
+    atomic_write_bytes(path, f"{head}{start}\n{readme_summary(numbers)}{end}{tail}".encode())
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "python jobs/reproduce.py") -> int:
@@ -433,6 +474,14 @@ def main(argv: Sequence[str] | None = None, prog: str = "python jobs/reproduce.p
     except (ConfigError, ReproduceError) as exc:
         print(f"config error: {exc}", file=sys.stderr)
         return 2
+    if args.page_only:
+        try:
+            md_path = write_page_again(args.output, args.readme)
+        except (ReproduceError, OSError, ValueError) as exc:
+            print(f"reproduce: {exc}", file=sys.stderr)
+            return 2
+        print(f"reproduce: {md_path} written again from its results.json")
+        return 0
     work = args.work or str(Path("outputs") / f"reproduce_{cfg.mode}")
     try:
         out = run_reproduce(cfg, args.output, work, f"{prog} {shlex.join(argv)}".strip(),
@@ -441,6 +490,8 @@ def main(argv: Sequence[str] | None = None, prog: str = "python jobs/reproduce.p
     except ReproduceError as exc:
         print(f"reproduce: {exc}", file=sys.stderr)
         return 2
+    if args.readme:
+        update_readme(args.readme, json.loads(Path(out["results_json"]).read_text()))
     print(f"reproduce: {out['results_md']} ({out['seconds']['total'] / 60:.1f} min, "
           f"{len(out['failures'])} failed runs)")
     return 1 if out["failures"] else 0
