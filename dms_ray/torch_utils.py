@@ -2,16 +2,28 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import torch
 from torch import nn
 
 
-def load_weights_file(path: Path) -> object:
-    """What a local weights file holds, on the CPU: ``.safetensors`` through safetensors, any
-    other suffix through ``torch.load(weights_only=True)``. Reader errors propagate (callers
-    turn them into a message naming the file and the setting it came from)."""
+def load_weights_file(path: Path | str) -> object:
+    """What a weights file holds, on the CPU: ``.safetensors`` through safetensors, any other
+    suffix through ``torch.load(weights_only=True)``; an object-store URI (``s3://…``) is read
+    whole first (:mod:`dms_ray.data.storage`). Reader errors propagate (callers turn them into
+    a message naming the file and the setting it came from)."""
+    from dms_ray.data import storage
+
+    if storage.is_uri(path):
+        data = storage.read_bytes(path)
+        if storage.name(path).endswith(".safetensors"):
+            from safetensors.torch import load
+
+            return load(data)
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    path = Path(path)
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
 

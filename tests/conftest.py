@@ -38,6 +38,16 @@ def ray_cluster(tmp_path_factory):
     ray.shutdown()
 
 
+@pytest.fixture(scope="module")
+def s3_env():
+    """moto's S3 server on loopback with one bucket (``s3_server.BUCKET``) for the module's
+    tests, the standard AWS_* variables pointing at it (``tests/s3_server.py``)."""
+    from s3_server import moto_s3
+
+    with moto_s3() as env:
+        yield env
+
+
 @pytest.fixture
 def mlflow_uri(tmp_path, monkeypatch):
     """A real SQLite-backed MLflow store in a temporary folder."""

@@ -7,53 +7,22 @@ killed mid-run. Done means every (sample, view) is in the bucket exactly once an
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
-import pyarrow.fs as pafs
 import pytest
-from local_cluster import LocalCluster, free_port, wait_for
+from local_cluster import LocalCluster, wait_for
+from s3_server import BUCKET, all_keys
 
 from dms_ray.data import storage
 from dms_ray.data.shards import read_table
 from dms_ray.data.synthetic_set import write_synthetic_shards
 from dms_ray.generate import lease as lease_mod
 
-moto_server = pytest.importorskip("moto.server")
+pytest.importorskip("moto.server")
 
-BUCKET = "dms-test"
 VIEWS = ("ll", "rr")
 N = 8
-
-
-@pytest.fixture(scope="module")
-def s3_env():
-    """moto's S3 server on 127.0.0.1 (a thread of this process: jobs reach it over TCP), the
-    standard AWS_* variables pointing at it (set here, and given to the Ray cluster), one bucket."""
-    port = free_port()
-    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "testing",
-           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    pafs.S3FileSystem(endpoint_override=env["AWS_ENDPOINT_URL"],
-                      allow_bucket_creation=True).create_dir(BUCKET)
-    yield env
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-    server.stop()
-
-
-def _all_keys(prefix: str) -> list[str]:
-    fs, path = storage.resolve(prefix)
-    return [i.path for i in fs.get_file_info(pafs.FileSelector(path, recursive=True,
-                                                               allow_not_found=True))
-            if i.type == pafs.FileType.File]
 
 
 def test_storage_round_trip_through_s3(s3_env):
@@ -77,7 +46,7 @@ def test_storage_round_trip_through_s3(s3_env):
     storage.delete(f"{base}/b/one.parquet")
     storage.delete(f"{base}/b/one.parquet")  # missing_ok
     storage.delete_tree(f"{base}/a")
-    assert _all_keys(base) == []
+    assert all_keys(base) == []
 
 
 def test_lease_on_an_object_store(s3_env, monkeypatch):
@@ -133,7 +102,7 @@ def assert_exactly_once(out: str) -> dict:
     table = read_table(storage.join(out, "views"), columns=["sample_id", "view"])
     pairs = list(zip(table.column("sample_id").to_pylist(), table.column("view").to_pylist()))
     assert len(pairs) == len(set(pairs)) == N * len(VIEWS), f"{len(pairs)} rows"
-    assert not [k for k in _all_keys(out) if k.endswith(".tmp")]
+    assert not [k for k in all_keys(out) if k.endswith(".tmp")]
     summary = json.loads(storage.read_bytes(storage.join(out, "summary.json")))
     assert summary["failed"] == 0 and summary["aborted"] == "", summary
     assert summary["written"] + summary["skipped"] == summary["inputs"] == N

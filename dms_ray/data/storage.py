@@ -24,6 +24,7 @@ variables; :func:`resolve` never uses it. Query options of the URI
 
 from __future__ import annotations
 
+import fnmatch
 import io
 import os
 import threading
@@ -75,6 +76,13 @@ def resolve(loc: Location) -> tuple[pafs.FileSystem, str]:
             fs, _ = pafs.FileSystem.from_uri(root)
             _cache[key] = fs
     return fs, f"{parts.netloc}{parts.path}".rstrip("/")
+
+
+def absolute(loc: Location) -> Location:
+    """``loc`` as a job hands it to other processes: a URI unchanged (normalised), a local path
+    with ``~`` expanded and made absolute (workers and trials run in other folders)."""
+    loc = location(loc)
+    return loc.expanduser().resolve() if isinstance(loc, Path) else loc
 
 
 def join(loc: Location, *parts: str | os.PathLike) -> Location:
@@ -143,6 +151,27 @@ def list_files(folder: Location, suffix: str = ".parquet") -> list[Location]:
     return [join(folder, n) for n in names]
 
 
+def find_dirs(folder: Location, pattern: str) -> list[Location]:
+    """The folders under ``folder`` matching ``pattern`` (``/``-separated parts, each an
+    :mod:`fnmatch` pattern, as :meth:`pathlib.Path.glob` matches: ``"checkpoint_*"``,
+    ``"ray/*/checkpoint_*"``), sorted. On an object store a folder is a common prefix: each part
+    costs one LIST (with a delimiter) per folder matched so far."""
+    folder = location(folder)
+    if isinstance(folder, Path):
+        return sorted(p for p in folder.glob(pattern) if p.is_dir())
+    found: list[Location] = [folder]
+    for part in pattern.strip("/").split("/"):
+        found = [join(f, n) for f in found for n in _subfolders(f) if fnmatch.fnmatchcase(n, part)]
+    return sorted(found, key=str)
+
+
+def _subfolders(folder: Location) -> list[str]:
+    """The names of the folders (common prefixes) directly in an object-store ``folder``."""
+    fs, path = resolve(folder)
+    infos = fs.get_file_info(pafs.FileSelector(path, allow_not_found=True))
+    return [i.base_name for i in infos if i.type == pafs.FileType.Directory]
+
+
 def read_bytes(loc: Location) -> bytes:
     """The whole file (``FileNotFoundError`` when there is none)."""
     if not is_uri(loc):
@@ -165,6 +194,19 @@ def write_bytes(loc: Location, data: bytes) -> None:
     fs, path = resolve(loc)
     with fs.open_output_stream(path) as f:
         f.write(data)
+
+
+def put_folder(src: Path, dst: Location, last: str | None = None) -> Location:
+    """Copy the files of the local folder ``src`` (sub-folders too) to ``dst``, each written
+    whole by :func:`write_bytes` (on an object store one object write per file), the file
+    named ``last`` after every other one: a reader that finds ``dst/last`` finds the rest
+    complete. Writing the same folder again overwrites the same objects (no rename is needed,
+    so none is made)."""
+    files = sorted(p for p in Path(src).rglob("*") if p.is_file())
+    files.sort(key=lambda p: p.relative_to(src).as_posix() == last)  # stable: ``last`` at the end
+    for f in files:
+        write_bytes(join(dst, *f.relative_to(src).parts), f.read_bytes())
+    return location(dst)
 
 
 def write_parquet(table: pa.Table, loc: Location) -> None:

@@ -8,6 +8,9 @@ rows into one row per sample with a PNG column per view, and :func:`join_views` 
 columns to stereo rows by ``sample_id``. Both work on Arrow tables (column-wise, no decoding).
 The synthetic set's rendered views are already wide (columns ``ll``, ``c``, …, ``ll_star``,
 ``rr_star``: view names, never ``*``): that is the "oracle" view source.
+
+A view folder may be an object-store URI (``s3://…``): its parts are listed and read through
+:mod:`dms_ray.data.storage`.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from dms_ray.data import storage
 from dms_ray.data.shards import (
     SYNTHETIC_VIEW_COLUMNS,
     VIEW_SCHEMA,
@@ -35,8 +39,9 @@ class MissingViewError(ShardError):
 
 
 def view_index(directory: str | Path) -> pa.Table:
-    """``sample_id``, ``view``, ``position``, ``params_key`` of every generated row (no images)."""
-    if not Path(directory).exists() or not part_files(directory):
+    """``sample_id``, ``view``, ``position``, ``params_key`` of every generated row (no images;
+    none when the folder does not exist)."""
+    if not storage.exists(directory) or not part_files(directory):
         return pa.table({"sample_id": pa.array([], pa.string()), "view": pa.array([], pa.string()),
                          "position": pa.array([], pa.float64()),
                          "params_key": pa.array([], pa.string())})

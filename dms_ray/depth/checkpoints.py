@@ -9,6 +9,11 @@ with ``torch.load(weights_only=True)``: a file that would unpickle anything else
 
 :func:`init_from` reads ``train.init_from`` (weights only, :mod:`dms_ray.train.init_from`): a
 checkpoint folder, a run's output folder (its newest checkpoint) or a weights file.
+
+An output on an object store (``s3://…``) keeps its checkpoints there as whole objects, step-named
+(``checkpoint_NNNNNNNN/state.pt``, then ``meta.json``, the marker, last: a retried write
+overwrites the same objects); they are written locally first (:func:`write_checkpoint` always
+writes a local folder) and read back from the URI (resume, ``train.init_from``).
 """
 
 from __future__ import annotations
@@ -19,11 +24,14 @@ from typing import Any
 
 import torch
 
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
 from dms_ray.depth.config import DepthConfig
 from dms_ray.depth.data import DepthDataError
 from dms_ray.depth.step import StepState
 from dms_ray.torch_utils import unwrap
 from dms_ray.train.checkpoints import (
+    checkpoint_folders,
     load_state_file,
     output_root,
     ray_root,
@@ -52,28 +60,41 @@ def write_checkpoint(folder: Path, model: torch.nn.Module, state: StepState, cfg
     return folder
 
 
-def read_checkpoint(folder: Path, model: torch.nn.Module, state: StepState) -> None:
-    """Load what :func:`write_checkpoint` wrote into ``model`` and ``state``."""
-    blob = load_state_file(Path(folder) / STATE_FILE)
+def read_checkpoint(folder: Location, model: torch.nn.Module, state: StepState) -> None:
+    """Load what :func:`write_checkpoint` wrote into ``model`` and ``state`` (a local folder or
+    a URI)."""
+    blob = load_state_file(storage.join(folder, STATE_FILE))
     unwrap(model).load_state_dict(blob["model"])
     state.optimizer.load_state_dict(blob["optimizer"])
     if state.scheduler is not None and blob.get("scheduler") is not None:
         state.scheduler.load_state_dict(blob["scheduler"])
     if state.scaler is not None and blob.get("scaler") is not None:
         state.scaler.load_state_dict(blob["scaler"])
-    meta = json.loads((folder / META_FILE).read_text())
+    meta = read_meta(folder)
     state.global_step = int(meta["global_step"])
     state.extra = {k: v for k, v in meta.items() if k not in ("global_step", "backbone", "views")}
 
 
-def checkpoint_step(folder: str | Path) -> int:
+def read_meta(folder: Location) -> dict[str, Any]:
+    """A checkpoint folder's ``meta.json``."""
+    return json.loads(storage.read_bytes(storage.join(folder, META_FILE)))
+
+
+def checkpoint_step(folder: Location) -> int:
     """The ``global_step`` a checkpoint folder was written at."""
-    return int(json.loads((Path(folder) / META_FILE).read_text())["global_step"])
+    return int(read_meta(folder)["global_step"])
 
 
-def checkpoint_roots(cfg: DepthConfig) -> tuple[Path, Path]:
-    """Where the in-process runner and Ray Train keep this run's checkpoints (and stage them)."""
-    return output_root(cfg.output) / "checkpoints", ray_root(cfg.output, cfg.name)
+def checkpoint_roots(cfg: DepthConfig) -> tuple[Location, Location]:
+    """Where the in-process runner and Ray Train keep this run's checkpoints (local folders or
+    URIs, as ``output``; :func:`dms_ray.train.staging.staging_root` says where they are
+    staged)."""
+    return storage.join(output_root(cfg.output), "checkpoints"), ray_root(cfg.output, cfg.name)
+
+
+def has_checkpoint(cfg: DepthConfig) -> bool:
+    """Whether the run's output holds a complete checkpoint (of either runner)."""
+    return any(checkpoint_folders(root, META_FILE) for root in checkpoint_roots(cfg))
 
 
 def sweep_leftovers(cfg: DepthConfig) -> list[Path]:
@@ -95,27 +116,29 @@ class DepthInitError(InitFromError, DepthDataError):
 RUN_PATTERNS = ("checkpoints/checkpoint_*", "ray/*/checkpoint_*")
 
 
-def init_source(path: str | Path, setting: str = "train.init_from") -> tuple[Path, dict[str, Any]]:
+def init_source(path: Location, setting: str = "train.init_from"
+                ) -> tuple[Location, dict[str, Any]]:
     """Where ``train.init_from`` takes its weights: ``(file, meta)``.
 
     A checkpoint folder (``state.pt`` + ``meta.json``, as resume uses; a Ray Train one too), a
     run's output folder (its newest checkpoint) or a weights file (a ``state.pt``, or a plain
     state dict ``.pt`` / ``.pth`` / ``.safetensors``). ``meta``: the checkpoint's ``meta.json``
-    (empty for a bare file). ``setting`` names where the path came from in errors."""
-    p = Path(path).expanduser().resolve()
-    if p.is_file():
-        meta_file = p.parent / META_FILE
-        return p, (json.loads(meta_file.read_text()) if p.name == STATE_FILE
-                   and meta_file.is_file() else {})
-    if not p.is_dir():
+    (empty for a bare file). ``setting`` names where the path came from in errors. Any of
+    these may be an object-store URI."""
+    p = storage.absolute(path)
+    if storage.is_file(p):
+        folder = storage.parent(p)
+        return p, (read_meta(folder) if storage.name(p) == STATE_FILE
+                   and storage.is_file(storage.join(folder, META_FILE)) else {})
+    if not storage.is_dir(p):
         raise DepthInitError(f"{setting} {str(path)!r}: no such file or folder")
-    folder = p if (p / STATE_FILE).is_file() else newest_checkpoint(
-        p, RUN_PATTERNS, META_FILE, lambda c: json_step(c / META_FILE))
-    if folder is None or not (folder / META_FILE).is_file():
+    folder = p if storage.is_file(storage.join(p, STATE_FILE)) else newest_checkpoint(
+        p, RUN_PATTERNS, META_FILE, lambda c: json_step(storage.join(c, META_FILE)))
+    if folder is None or not storage.is_file(storage.join(folder, META_FILE)):
         raise DepthInitError(
             f"{setting} {str(path)!r}: a folder with neither a checkpoint ({STATE_FILE} + "
             f"{META_FILE}) nor a run's checkpoints ({', '.join(RUN_PATTERNS)})")
-    return folder / STATE_FILE, json.loads((folder / META_FILE).read_text())
+    return storage.join(folder, STATE_FILE), read_meta(folder)
 
 
 def init_from(model: torch.nn.Module, cfg: DepthConfig) -> dict[str, Any]:
@@ -141,6 +164,6 @@ def init_from(model: torch.nn.Module, cfg: DepthConfig) -> dict[str, Any]:
 
 __all__ = [
     "META_FILE", "STATE_FILE", "DepthInitError", "checkpoint_roots", "local_store",
-    "checkpoint_step", "init_from", "init_source", "read_checkpoint", "sweep_leftovers",
-    "write_checkpoint",
+    "checkpoint_step", "has_checkpoint", "init_from", "init_source", "read_checkpoint",
+    "read_meta", "sweep_leftovers", "write_checkpoint",
 ]

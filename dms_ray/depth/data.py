@@ -11,6 +11,10 @@ Row batches (:data:`Rows`) are lists of shard-row dicts (``left``, ``right`` and
 columns of :func:`view_columns`); :func:`endless_batches` turns any per-epoch source of them
 into the endless iterator the training loop consumes (:func:`table_batches` here, the Ray Data
 shard in :mod:`dms_ray.distributed.train_depth`).
+
+``data.path``, ``data.val_path`` and ``data.views`` are local folders or object-store URIs
+(``s3://…``): the shards and view parts are listed and read through
+:mod:`dms_ray.data.storage` (pyarrow filesystems), never as local paths.
 """
 
 from __future__ import annotations
@@ -24,8 +28,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from dms_ray.data import storage
 from dms_ray.data.codec import decode_png, disp_from_bytes
 from dms_ray.data.shards import STEREO_COLUMNS, ShardError, decode_eval_gt, read_table
+from dms_ray.data.storage import Location
 from dms_ray.data.views_io import MissingViewError, check_oracle_columns, join_views, wide_views
 from dms_ray.depth.config import ORACLE, DepthConfig
 from dms_ray.views import ViewSpec
@@ -63,7 +69,7 @@ def read_stereo(cfg: DepthConfig, path: str | None = None) -> pa.Table:
     split column."""
     if not cfg.data.path and not path:
         raise DepthDataError("no training data: pass --data SHARDS")
-    path = Path(path or cfg.data.path)
+    path = storage.location(path or cfg.data.path)
     try:
         stereo = read_table(path)
     except ShardError as exc:
@@ -96,7 +102,7 @@ def in_order_of(table: pa.Table, reference: pa.Table) -> pa.Table:
     return table.take(pc.sort_indices(pos))
 
 
-def select_split(table: pa.Table, split: str, key: str, where: str | Path) -> pa.Table:
+def select_split(table: pa.Table, split: str, key: str, where: Location) -> pa.Table:
     """The rows of ``split``; none is an error naming the split, the config key that chose
     it and the splits the data has."""
     rows = _split(table, split)
@@ -113,7 +119,7 @@ def load_tables(cfg: DepthConfig) -> tuple[pa.Table, pa.Table, dict[str, float]]
     Raises :class:`MissingViewError` (a view not in the source), :class:`DepthDataError`
     (no shards, no training rows) before any training starts.
     """
-    path = Path(cfg.data.path)
+    path = storage.location(cfg.data.path)
     specs = cfg.view_specs
     generated = [s for s in specs if s.is_generated]
     stereo = read_stereo(cfg)
@@ -123,19 +129,27 @@ def load_tables(cfg: DepthConfig) -> tuple[pa.Table, pa.Table, dict[str, float]]
         if cfg.data.views == ORACLE:
             check_oracle_columns(train, generated, where=str(path))
         else:
-            views_dir = Path(cfg.data.views)
-            if views_dir.is_dir() and not any(views_dir.glob("*.parquet")) \
-                    and (views_dir / "views").is_dir():
-                views_dir = views_dir / "views"  # jobs/generate.py's OUTPUT folder was named
-            if not views_dir.exists():
-                raise MissingViewError(f"{views_dir}: generated-view folder not found "
-                                       f"(views {', '.join(s.name for s in generated)} needed)")
+            views_dir = views_folder(cfg.data.views, generated)
             joined = join_views(train, wide_views(views_dir, generated), where=str(views_dir))
             train = in_order_of(joined, train)
     cols = view_columns(specs)
     keep = [c for c in ("sample_id", "left", "right", "height", "width") if c in train.column_names]
     keep += [c for c in cols if c != "right"]
     return train.select(keep), val, cols
+
+
+def views_folder(views: Location, needed: Iterable[ViewSpec]) -> Location:
+    """The generated-view folder ``data.views`` names: the folder of parts itself, or
+    ``jobs/generate.py``'s OUTPUT holding it as ``views/`` (local or a URI). None there is a
+    :class:`MissingViewError` naming the ``needed`` views."""
+    folder = storage.location(views)
+    if storage.is_dir(folder) and not storage.list_files(folder) \
+            and storage.is_dir(storage.join(folder, "views")):
+        folder = storage.join(folder, "views")  # jobs/generate.py's OUTPUT folder was named
+    if not storage.exists(folder):
+        raise MissingViewError(f"{folder}: generated-view folder not found "
+                               f"(views {', '.join(s.name for s in needed)} needed)")
+    return folder
 
 
 # --------------------------------------------------------------------------------------------
@@ -257,7 +271,7 @@ def table_batches(table: pa.Table, batch_size: int, seed: int, start_epoch: int 
 __all__ = [
     "DepthDataError", "Example", "Rows", "TrainingInputError", "decode_example", "decode_val",
     "endless_batches", "fill_rows", "in_order_of", "load_tables", "read_stereo", "select_split",
-    "table_batches", "val_examples", "val_table", "view_columns",
+    "table_batches", "val_examples", "val_table", "view_columns", "views_folder",
 ]
 
 

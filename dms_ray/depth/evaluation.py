@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from dms_ray.data.shards import atomic_write_bytes
+from dms_ray.data import storage
 from dms_ray.depth.batch import image_tensor
 from dms_ray.depth.config import DepthConfig, DepthEvalOptions
 from dms_ray.depth.data import Example
@@ -190,12 +189,11 @@ def eval_and_pictures(model: torch.nn.Module, cfg: DepthConfig, val: list[Exampl
     metrics = evaluate(unwrap(model), val, cfg.model.max_disp, device, depth, preds,
                        depth_from_disp=e.depth)
     metrics["eval_seconds"] = time.perf_counter() - t0
-    folder = Path(cfg.output) / "pictures"
     shown = evaluated_examples(val)[: e.pictures]
     for i, (ex, pred) in enumerate(zip(shown, preds, strict=False)):
         picture = val_picture(ex, pred, cfg.model.max_disp)
         name = f"step_{step:08d}_{i}.png"
-        atomic_write_bytes(folder / name, encode_png(picture))
+        storage.write_bytes(storage.join(cfg.output, "pictures", name), encode_png(picture))
         if log_images:
             from dms_ray import tracking
 

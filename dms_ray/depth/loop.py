@@ -13,6 +13,11 @@ a ``MissingViewError`` before anything starts), resolve the config (:func:`prepa
 (``global_step`` and the MLflow run continue). Rank 0 evaluates the val split, logs to MLflow
 (flat params, ``loss``/``lr``, ``epe_*``/``px3_*``/``d1_*``, pictures) and writes
 ``OUTPUT/result.json``.
+
+Every location may be an object-store URI (``s3://…``): ``data.path``, ``data.views``,
+``data.val_path``, ``output`` and ``train.init_from`` go through :mod:`dms_ray.data.storage`
+(local paths are made absolute, URIs kept as given); an ``output`` URI receives its
+``config.yaml``, ``result.json``, pictures and checkpoints as whole objects.
 """
 
 from __future__ import annotations
@@ -23,7 +28,6 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,13 +36,13 @@ import torch
 
 from dms_ray import tracking
 from dms_ray.config import dump_yaml, to_dict
-from dms_ray.data.shards import atomic_write_bytes
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
 from dms_ray.depth.backbones import build_backbone, is_stereo, tiny_kwargs
 from dms_ray.depth.batch import collate, move_batch, random_crop
 from dms_ray.depth.checkpoints import (
-    META_FILE,
-    checkpoint_roots,
     checkpoint_step,
+    has_checkpoint,
     init_from,
     local_store,
     read_checkpoint,
@@ -120,7 +124,7 @@ def _build_training(cfg: DepthConfig, ctx: TrainContext
 
 
 def _resume_or_init(cfg: DepthConfig, core: torch.nn.Module, state: StepState,
-                    resume: Path | None, rank: int) -> dict[str, Any]:
+                    resume: Location | None, rank: int) -> dict[str, Any]:
     """Continue from ``resume``, else load ``train.init_from`` (weights only: the optimiser and
     step stay fresh); returns the init_from params (empty when resuming or starting fresh)."""
     if resume is not None:
@@ -155,9 +159,9 @@ def _report(cfg: DepthConfig, ctx: TrainContext, net: torch.nn.Module, state: St
             log.info("step %d validation: EPE %.3f px, >3px %.2f %%", step,
                      vm.get("epe_all", math.nan), vm.get("px3_all", math.nan))
     if do_ckpt and ctx.rank == 0:
-        # written inside the output, removed if the write or the hand-over fails
-        root = getattr(ctx, "staging_root", None) or Path(cfg.output) / "checkpoints"
-        with staging_folder(root) as ckpt_dir:
+        # written in the context's staging root (inside a local output), removed if the write
+        # or the hand-over fails
+        with staging_folder(ctx.staging_root) as ckpt_dir:
             ctx.report(metrics, write_checkpoint(ckpt_dir, net, state, cfg))
     else:
         ctx.report(metrics, None)
@@ -165,7 +169,7 @@ def _report(cfg: DepthConfig, ctx: TrainContext, net: torch.nn.Module, state: St
 
 
 def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example],
-        ctx: TrainContext, resume: Path | None = None) -> dict[str, Any]:
+        ctx: TrainContext, resume: Location | None = None) -> dict[str, Any]:
     """Train ``cfg.model`` until ``cfg.train.max_steps`` on one worker (plain torch).
 
     Args:
@@ -173,7 +177,7 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
             ``right`` and the view columns of :func:`view_columns`), ``train.batch_size`` each.
         val_examples: decoded validation frames (rank 0; others pass ``[]``).
         ctx: rank, world size, device, model wrapping, reports (:class:`TrainContext`).
-        resume: a checkpoint folder to continue from (``global_step`` and the MLflow run too);
+        resume: a checkpoint folder (or URI) to continue from (``global_step`` and the MLflow run too);
             it wins over ``train.init_from``, which only applies to a fresh start (weights only,
             then a validation at step 0 of the weights it loaded).
     Returns:
@@ -231,8 +235,7 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
     last = {**last, "global_step": state.global_step, "start_step": start_step,
             "mlflow_run_id": state.extra.get("mlflow_run_id")}
     if rank == 0:
-        atomic_write_bytes(Path(cfg.output) / RESULT_FILE,
-                           json.dumps(last, indent=2, default=str).encode())
+        write_result(cfg, last)
     return last
 
 
@@ -242,19 +245,18 @@ def fit(cfg: DepthConfig, data_iter: Iterator[Rows], val_examples: list[Example]
 
 
 def prepare(cfg: DepthConfig, num_train: int, workers: int) -> DepthConfig:
-    """Absolute paths, the resolved MLflow URI and ``train.max_steps`` (from epochs)."""
+    """Absolute paths (URIs as given), the resolved MLflow URI and ``train.max_steps`` (from
+    epochs)."""
     if not cfg.output:
         raise DepthDataError("no output folder: pass --output DIR")
-    output = str(Path(cfg.output).expanduser().resolve())
+    output = _absolute(cfg.output)
     data = dataclasses.replace(
-        cfg.data, path=str(Path(cfg.data.path).expanduser().resolve()),
-        views=cfg.data.views if cfg.data.views == ORACLE
-        else str(Path(cfg.data.views).expanduser().resolve()),
-        val_path=str(Path(cfg.data.val_path).expanduser().resolve()) if cfg.data.val_path else "")
+        cfg.data, path=_absolute(cfg.data.path),
+        views=cfg.data.views if cfg.data.views == ORACLE else _absolute(cfg.data.views),
+        val_path=_absolute(cfg.data.val_path) if cfg.data.val_path else "")
     train = cfg.train
     if train.init_from:  # workers run elsewhere: an absolute path
-        train = dataclasses.replace(train, init_from=str(Path(train.init_from).expanduser()
-                                                         .resolve()))
+        train = dataclasses.replace(train, init_from=_absolute(train.init_from))
     max_steps = cfg.train.max_steps
     if max_steps == 0:
         # a set smaller than one global batch: an epoch is one step (batches are filled)
@@ -271,14 +273,17 @@ def prepare(cfg: DepthConfig, num_train: int, workers: int) -> DepthConfig:
                                train=dataclasses.replace(train, max_steps=max_steps))
 
 
+def _absolute(loc: str) -> str:
+    """A config's location for processes elsewhere: a local path absolute, a URI as given."""
+    return str(storage.absolute(loc))
+
+
 def check_init_from(cfg: DepthConfig) -> None:
     """Fail before training on a ``train.init_from`` that is missing or does not fit the
     network (naming the file), unless the run already has a checkpoint (it resumes)."""
     if not cfg.train.init_from:
         return
-    has_checkpoint = any((p / META_FILE).is_file() for root in checkpoint_roots(cfg)
-                         for p in root.glob("checkpoint_*"))
-    if not has_checkpoint:
+    if not has_checkpoint(cfg):
         init_from(build_model(cfg), cfg)
 
 
@@ -288,9 +293,9 @@ def start_job(cfg: DepthConfig, workers: int) -> tuple[DepthConfig, pa.Table, pa
     train, val, _ = load_tables(cfg)
     cfg = prepare(cfg, train.num_rows, workers)
     check_init_from(cfg)
-    Path(cfg.output).mkdir(parents=True, exist_ok=True)
+    storage.make_dirs(cfg.output)
     sweep_leftovers(cfg)  # what a killed run left half-written
-    dump_yaml(cfg, Path(cfg.output) / "config.yaml")
+    storage.write_bytes(storage.join(cfg.output, "config.yaml"), dump_yaml(cfg).encode())
     log.info("%d training rows, %d validation frames, views %s, %d steps", train.num_rows,
              val.num_rows, ",".join(s.name for s in cfg.view_specs), cfg.train.max_steps)
     return cfg, train, val
@@ -315,19 +320,25 @@ def train_depth_inprocess(cfg: DepthConfig, report: ReportFn | None = None) -> d
 
 def read_result(cfg: DepthConfig) -> dict[str, Any]:
     """``OUTPUT/result.json`` as written by rank 0 (empty when there is none)."""
-    path = Path(cfg.output) / RESULT_FILE
-    return json.loads(path.read_text()) if path.is_file() else {}
+    path = storage.join(cfg.output, RESULT_FILE)
+    return json.loads(storage.read_bytes(path)) if storage.is_file(path) else {}
 
 
-def finish(cfg: DepthConfig, result: dict[str, Any], checkpoint: Path | None) -> dict[str, Any]:
+def write_result(cfg: DepthConfig, result: dict[str, Any]) -> None:
+    """``OUTPUT/result.json``, written whole (a local rename or one object)."""
+    storage.write_bytes(storage.join(cfg.output, RESULT_FILE),
+                        json.dumps(result, indent=2, default=str).encode())
+
+
+def finish(cfg: DepthConfig, result: dict[str, Any], checkpoint: Location | None
+           ) -> dict[str, Any]:
     """``result`` over ``OUTPUT/result.json`` plus the checkpoint, pictures and output paths,
     written back to ``result.json`` and returned."""
     out = {**read_result(cfg), **result}
     out["checkpoint"] = str(checkpoint) if checkpoint is not None else None
-    out["pictures"] = str(Path(cfg.output) / "pictures")
+    out["pictures"] = str(storage.join(cfg.output, "pictures"))
     out["output"] = cfg.output
-    atomic_write_bytes(Path(cfg.output) / RESULT_FILE,
-                       json.dumps(out, indent=2, default=str).encode())
+    write_result(cfg, out)
     return out
 
 
@@ -347,5 +358,5 @@ def summary_line(result: dict[str, Any]) -> str:
 
 __all__ = [
     "LocalContext", "ReportFn", "TrainContext", "build_model", "check_init_from", "finish", "fit",
-    "prepare", "read_result", "start_job", "summary_line", "train_depth_inprocess",
+    "prepare", "read_result", "start_job", "summary_line", "train_depth_inprocess", "write_result",
 ]

@@ -13,11 +13,22 @@ every worker of a Ray Train v2 ``TorchTrainer``.
    rank 0 reads the val split itself (a shared filesystem, like the output);
 4. re-running the same command resumes: Ray Train hands the last checkpoint to the workers and
    ``global_step`` continues (so does the MLflow run).
+
+An ``output`` on an object store (``s3://bucket/run``) is Ray Train's storage too
+(:func:`ray_storage`): ``RunConfig(storage_path="bucket/run/ray", storage_filesystem=…)`` with
+the filesystem of :func:`dms_ray.data.storage.resolve` (the same S3 settings as every other
+read and write). What this relies on in Ray 2.x: Train uploads a reported checkpoint folder
+through that pyarrow filesystem (``pyarrow.fs.copy_files``: one object per file, under
+``checkpoint_NNNNNNNN``, the name given here), keeps its own run state beside them, and on a
+re-run downloads the latest one (``Checkpoint.as_directory``); rank 0 then stages checkpoints
+in a local folder (:func:`dms_ray.train.staging.staging_root`). Every node needs the S3
+settings in its environment (the workers read the val split and write pictures there).
 """
 
 from __future__ import annotations
 
 import logging
+import posixpath
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,6 +37,8 @@ import numpy as np
 import torch
 
 from dms_ray.config import from_dict, to_dict
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
 from dms_ray.depth.checkpoints import META_FILE, checkpoint_roots, checkpoint_step
 from dms_ray.depth.config import DepthConfig
 from dms_ray.depth.data import Example, Rows, endless_batches, fill_rows, val_examples, warn_small
@@ -33,6 +46,7 @@ from dms_ray.depth.loop import finish, fit, read_result, start_job
 from dms_ray.distributed.cluster import ResourceError, worker_resources
 from dms_ray.train import runs
 from dms_ray.train.checkpoints import checkpoint_folders, newest
+from dms_ray.train.staging import staging_root
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +84,7 @@ class RayContext:
         import ray.train
         import ray.train.torch
 
-        self.staging_root = staging_root  # OUTPUT/ray/NAME: the output's filesystem
+        self.staging_root = staging_root  # OUTPUT/ray/NAME, or a local folder for a URI
         ctx = ray.train.get_context()
         self.rank = ctx.get_world_rank()
         self.world_size = ctx.get_world_size()
@@ -91,7 +105,7 @@ class RayContext:
         if checkpoint_dir is not None:
             checkpoint = ray.train.Checkpoint.from_directory(str(checkpoint_dir))
             name = f"checkpoint_{int(metrics['global_step']):08d}"
-        # Ray Train copies the folder into OUTPUT/ray/NAME; fit then removes the original
+        # Ray Train copies (uploads) the folder into OUTPUT/ray/NAME; fit then removes the original
         ray.train.report(metrics, checkpoint=checkpoint, checkpoint_dir_name=name)
 
 
@@ -100,7 +114,7 @@ def ray_worker_loop(config: dict[str, Any]) -> None:
     import ray.train
 
     cfg = from_dict(DepthConfig, config["cfg"])
-    ctx = RayContext(checkpoint_roots(cfg)[1])
+    ctx = RayContext(staging_root(checkpoint_roots(cfg)[1]))
     shard = ray.train.get_dataset_shard("train")
     data = ray_batches(shard, cfg.train.batch_size, cfg.train.seed, cfg.data.shuffle_buffer,
                        ctx.rank)
@@ -121,6 +135,25 @@ def end_killed_run(cfg: DepthConfig) -> bool:
     return runs.end_killed_run(cfg.tracking, latest, META_FILE, cfg.tracking.tracking_uri)
 
 
+def ray_storage(output: Location) -> tuple[str, Any]:
+    """``(storage_path, storage_filesystem)`` of Ray Train's ``RunConfig`` for a run's output:
+    ``OUTPUT/ray`` absolute and no filesystem (Ray's local one) for a folder; for a URI the
+    path within the bucket and its pyarrow filesystem (:func:`dms_ray.data.storage.resolve`)."""
+    root = storage.join(storage.absolute(output), "ray")
+    if not storage.is_uri(root):
+        return str(root), None
+    fs, path = storage.resolve(root)
+    return path, fs
+
+
+def ray_checkpoint(cfg: DepthConfig, checkpoint: Any) -> Location | None:
+    """Where a Ray Train checkpoint is, as this job names locations (a URI for an object
+    store: ``Checkpoint.path`` is the path within its filesystem)."""
+    if checkpoint is None:
+        return None
+    return storage.join(checkpoint_roots(cfg)[1], posixpath.basename(checkpoint.path.rstrip("/")))
+
+
 def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[str, Any]:
     """Train with Ray Train v2 (``TorchTrainer``); re-running the same command resumes.
 
@@ -136,6 +169,7 @@ def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[st
     cfg, train, _ = start_job(cfg, cfg.scaling.workers)
     if not ray.is_initialized():
         ray.init()
+    storage_path, storage_fs = ray_storage(cfg.output)
     # the resource rule (dms_ray.distributed.cluster): the workers leave data_cpus free for
     # the Ray Data tasks that feed them
     gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.workers,
@@ -147,7 +181,8 @@ def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[st
                                   resources_per_worker=resources),
         run_config=RunConfig(
             name=cfg.name,
-            storage_path=str(Path(cfg.output) / "ray"),  # absolute (Ray Train needs it)
+            storage_path=storage_path,  # absolute (Ray Train needs it), or a bucket path
+            storage_filesystem=storage_fs,
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.train.keep_last),
             failure_config=FailureConfig(max_failures=cfg.scaling.max_failures),
             callbacks=callbacks,
@@ -165,8 +200,8 @@ def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[st
         raise
     merged = read_result(cfg)
     merged.update(result.metrics or {})
-    ckpt = Path(result.checkpoint.path) if result.checkpoint is not None else None
-    return finish(cfg, merged, ckpt)
+    return finish(cfg, merged, ray_checkpoint(cfg, result.checkpoint))
 
 
-__all__ = ["RayContext", "ResourceError", "end_killed_run", "ray_batches", "ray_worker_loop", "train_depth"]
+__all__ = ["RayContext", "ResourceError", "end_killed_run", "ray_batches", "ray_checkpoint",
+           "ray_storage", "ray_worker_loop", "train_depth"]

@@ -54,6 +54,7 @@ from dms_ray.sweep.config import (
     Variant,
     base_depth_config,
     dotted,
+    resolve_location,
     resolve_path,
 )
 from dms_ray.sweep.driver import (
@@ -118,7 +119,7 @@ __all__ = [
     "compare_sweep", "completed_training", "dotted", "evaluations_per_trial",
     "generate_missing_views", "generator_by_view", "log_outputs", "log_step", "max_concurrent",
     "missing_view_message", "mlflow_client", "needed_views", "numeric_metrics", "param_space",
-    "prepare_data", "resolve_path", "run_sweep", "sweep_trial", "train_sample_ids",
+    "prepare_data", "resolve_location", "resolve_path", "run_sweep", "sweep_trial", "train_sample_ids",
     "trial_footprint", "trial_generator", "trial_label", "trial_settings", "trial_use_gpu",
     "variant_label", "variants", "varying_keys",
 ]

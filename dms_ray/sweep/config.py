@@ -48,7 +48,8 @@ class SyntheticConfig:
 class SweepDataConfig:
     """path: stereo shards ("" = the depth config's, else a rendered synthetic set); views:
     ``oracle``, a generated-view folder, ``generated`` (= ``OUTPUT/generated/views``) or ""
-    (= the depth config's)."""
+    (= the depth config's). Both may be object-store URIs (``s3://…``), passed to every
+    trial as given (:func:`resolve_location`)."""
 
     path: str = ""
     views: str = ""
@@ -163,6 +164,14 @@ def resolve_path(path: str | Path) -> Path:
         return p.resolve()
     candidate = REPO_ROOT / p
     return candidate.resolve() if candidate.exists() else p.resolve()
+
+
+def resolve_location(loc: str) -> str:
+    """A data location for the trials: an object-store URI as given (never a local path),
+    else :func:`resolve_path`."""
+    from dms_ray.data import storage
+
+    return str(storage.location(loc)) if storage.is_uri(loc) else str(resolve_path(loc))
 
 
 def base_depth_config(cfg: SweepConfig) -> Any:

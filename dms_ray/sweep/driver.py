@@ -17,6 +17,7 @@ from typing import Any
 from ray.tune import Callback
 
 from dms_ray.config import replace, to_dict
+from dms_ray.data.storage import Location
 from dms_ray.data.views_io import MissingViewError
 from dms_ray.sweep.config import GENERATED, ORACLE, SweepConfig, SweepError, Variant, base_depth_config
 from dms_ray.sweep.resources import asha_scheduler, max_concurrent, trial_footprint, trial_use_gpu
@@ -264,7 +265,8 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
     return result
 
 
-def _checked_views(cfg: SweepConfig, base: Any, stereo: Path, views: str, rows: Sequence[Variant],
+def _checked_views(cfg: SweepConfig, base: Any, stereo: Location, views: str,
+                   rows: Sequence[Variant],
                    uri: str, generate_missing: bool) -> dict[str, str]:
     """Check that every view the rows need is there (generating the missing ones if asked,
     else raising :class:`MissingViewError`); the generator id of each needed view."""
@@ -274,7 +276,7 @@ def _checked_views(cfg: SweepConfig, base: Any, stereo: Path, views: str, rows: 
         if views == ORACLE:
             raise SweepError(missing_view_message(stereo, views, missing, {}) +
                              "; oracle views cannot be generated")
-        generate_missing_views(cfg, stereo, Path(views), missing, uri)
+        generate_missing_views(cfg, stereo, views, missing, uri)
         missing = check_views(stereo, views, needed, base.data.train_split)
     if missing:
         from dms_ray.data.views_io import available_positions
@@ -348,7 +350,7 @@ def _tuner(cfg: SweepConfig, constants: dict[str, Any], request: dict[str, float
 
 
 def _sweep_result(cfg: SweepConfig, grid: Any, failures: FailureLog, constants: dict[str, Any],
-                  run_dir: Path, stereo: Path, views: str, compare: bool) -> SweepResult:
+                  run_dir: Path, stereo: Location, views: str, compare: bool) -> SweepResult:
     """The outcomes of a fitted sweep (``constants``: the trials' context), logged to the
     active parent run with ``summary.json``, ``sweep.yaml`` and, if ``compare``, the compare
     table."""

@@ -1,6 +1,9 @@
 """Data and views of a sweep: the stereo shards and view source (:func:`prepare_data`), the
 views every trial needs checked before any trial starts (:func:`check_views`), missing ones
-generated once (:func:`generate_missing_views`), and the generator provenance per view."""
+generated once (:func:`generate_missing_views`), and the generator provenance per view.
+
+The shards and the view source may be object-store URIs (``s3://…``): they stay strings and
+are listed and read through :mod:`dms_ray.data.storage`, never resolved as local paths."""
 
 from __future__ import annotations
 
@@ -11,23 +14,33 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dms_ray.sweep.config import GENERATED, ORACLE, SweepConfig, SweepError, Variant, resolve_path
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
+from dms_ray.sweep.config import (
+    GENERATED,
+    ORACLE,
+    SweepConfig,
+    SweepError,
+    Variant,
+    resolve_location,
+)
 from dms_ray.views import ViewSpec, parse_views
 
 log = logging.getLogger(__name__)
 
 
-def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Path, str]:
+def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Location, str]:
     """(stereo shards, view source): the sweep's, else the depth config's, else a synthetic set
-    rendered into ``OUTPUT/data`` (reused when it exists) with its oracle views."""
+    rendered into ``OUTPUT/data`` (reused when it exists) with its oracle views. A URI stays a
+    URI (:func:`resolve_location`)."""
     from dms_ray.data.shards import part_files
     from dms_ray.data.synthetic_set import write_synthetic_shards
 
     path = cfg.data.path or base.data.path
     views = cfg.data.views or base.data.views or ORACLE
     if path:
-        stereo = resolve_path(path)
-        if not stereo.exists() or (stereo.is_dir() and not part_files(stereo)):
+        stereo = storage.location(resolve_location(path))
+        if not storage.exists(stereo) or (storage.is_dir(stereo) and not part_files(stereo)):
             raise SweepError(f"data.path {path}: no stereo shards at {stereo}")
     else:
         s = cfg.data.synthetic
@@ -41,18 +54,22 @@ def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Path, str]:
     if views == GENERATED:
         views = str(root / "generated" / "views")
     elif views != ORACLE:
-        views = str(resolve_path(views))
+        views = resolve_location(views)
     return stereo, views
+
+
+def _first_schema_names(stereo: Location) -> set[str]:
+    """The column names of the first shard file (its footer only)."""
+    from dms_ray.data.shards import part_files
+
+    return set(storage.read_schema(part_files(stereo)[0]).names)
 
 
 def _has_every_view(stereo: Path) -> bool:
     """Whether a rendered synthetic set has every rendered-view column of this version."""
-    import pyarrow.parquet as pq
+    from dms_ray.data.shards import SYNTHETIC_VIEW_COLUMNS
 
-    from dms_ray.data.shards import SYNTHETIC_VIEW_COLUMNS, part_files
-
-    names = set(pq.read_schema(part_files(stereo)[0]).names)
-    return set(SYNTHETIC_VIEW_COLUMNS) <= names
+    return set(SYNTHETIC_VIEW_COLUMNS) <= _first_schema_names(stereo)
 
 
 def needed_views(rows: Sequence[Variant]) -> list[ViewSpec]:
@@ -65,7 +82,7 @@ def needed_views(rows: Sequence[Variant]) -> list[ViewSpec]:
     return out
 
 
-def train_sample_ids(stereo: Path, split: str) -> list[str]:
+def train_sample_ids(stereo: Location, split: str) -> list[str]:
     """``sample_id`` of the stereo shards' training split (two small columns read)."""
     import pyarrow.compute as pc
 
@@ -81,7 +98,7 @@ def train_sample_ids(stereo: Path, split: str) -> list[str]:
     return ids
 
 
-def check_views(stereo: Path, views: str, needed: Sequence[ViewSpec], split: str = "train"
+def check_views(stereo: Location, views: str, needed: Sequence[ViewSpec], split: str = "train"
                 ) -> list[ViewSpec]:
     """The views of ``needed`` that the view source lacks (for any training sample).
 
@@ -92,11 +109,7 @@ def check_views(stereo: Path, views: str, needed: Sequence[ViewSpec], split: str
     if not needed:
         return []
     if views == ORACLE:
-        import pyarrow.parquet as pq
-
-        from dms_ray.data.shards import part_files
-
-        columns = set(pq.read_schema(part_files(stereo)[0]).names)
+        columns = _first_schema_names(stereo)
         return [s for s in needed if s.name not in columns]
     from dms_ray.data.views_io import view_index
 
@@ -118,7 +131,7 @@ def check_views(stereo: Path, views: str, needed: Sequence[ViewSpec], split: str
     return missing
 
 
-def missing_view_message(stereo: Path, views: str, missing: Sequence[ViewSpec],
+def missing_view_message(stereo: Location, views: str, missing: Sequence[ViewSpec],
                          available: Mapping[str, float]) -> str:
     what = ", ".join(f"{s.name} (s={s.position:g})" for s in missing)
     if views == ORACLE:
@@ -133,17 +146,17 @@ def missing_view_message(stereo: Path, views: str, missing: Sequence[ViewSpec],
             f"{what}; available: {have}. Run with --generate-missing to generate them first.")
 
 
-def generate_missing_views(cfg: SweepConfig, stereo: Path, views_dir: Path,
+def generate_missing_views(cfg: SweepConfig, stereo: Location, views_dir: Location,
                            missing: Sequence[ViewSpec], tracking_uri: str) -> Any:
     """One pass of the generation pipeline for the missing views, written to ``views_dir``
-    (which must be ``<generate output>/views``, the pipeline's layout)."""
+    (which must be ``<generate output>/views``, the pipeline's layout; a URI too)."""
     from dms_ray.distributed.generate import run_generate
 
-    if views_dir.name != "views":
+    if storage.name(views_dir) != "views":
         raise SweepError(f"{views_dir}: --generate-missing writes OUTPUT/views of the generation "
                          f"job; name the views folder '<something>/views'")
     gen = dataclasses.replace(
-        cfg.generate, input=str(stereo), dataset="shards", output=str(views_dir.parent),
+        cfg.generate, input=str(stereo), dataset="shards", output=str(storage.parent(views_dir)),
         views=tuple(s.name for s in missing),
         tracking=dataclasses.replace(cfg.generate.tracking, tracking_uri=tracking_uri))
     log.info("generating %s for %s into %s", ",".join(gen.views), stereo, views_dir)

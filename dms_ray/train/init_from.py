@@ -12,17 +12,20 @@ This module holds what both jobs share: reading a weights file (``.safetensors``
 ``torch.load(weights_only=True)`` file: no pickled code runs), the strict key / shape check that
 names the file and the first offending key, and finding a run folder's newest checkpoint. What
 a checkpoint *folder* of each job holds is read by the job's own ``checkpoints`` module.
+A source may be an object-store URI (``s3://…``, :mod:`dms_ray.data.storage`): it is listed
+and read there.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterable, Mapping
-from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
 from dms_ray.torch_utils import load_weights_file
 
 
@@ -30,14 +33,14 @@ class InitFromError(ValueError):
     """A ``train.init_from`` source that is missing, unreadable or does not fit the model."""
 
 
-def read_weights(file: Path, key: str | None = None) -> dict[str, Tensor]:
+def read_weights(file: Location, key: str | None = None) -> dict[str, Tensor]:
     """The tensors of ``file`` (``.safetensors``, else ``torch.load(weights_only=True)``).
 
     ``key``: take the state dict nested under this key when the file holds one (a training
     state with ``model`` / ``unet`` beside the optimiser). DDP's ``module.`` prefixes are
     dropped; non-tensor entries are ignored."""
-    file = Path(file)
-    if not file.is_file():
+    file = storage.location(file)
+    if not storage.is_file(file):
         raise InitFromError(f"train.init_from {str(file)!r}: no such file")
     try:
         raw = load_weights_file(file)
@@ -56,7 +59,7 @@ def read_weights(file: Path, key: str | None = None) -> dict[str, Tensor]:
     return state
 
 
-def load_into(module: nn.Module, state: Mapping[str, Tensor], file: Path, what: str) -> int:
+def load_into(module: nn.Module, state: Mapping[str, Tensor], file: Location, what: str) -> int:
     """Copy ``state`` into ``module`` strictly (every key, every shape); returns the number of
     tensors. ``what`` names the model in the error (e.g. ``model.backbone=pasmnet``)."""
     target = module.state_dict()
@@ -80,18 +83,19 @@ def load_into(module: nn.Module, state: Mapping[str, Tensor], file: Path, what: 
     return len(state)
 
 
-def newest_checkpoint(run_folder: Path, patterns: Iterable[str], marker: str,
-                      step_of: Callable[[Path], int]) -> Path | None:
+def newest_checkpoint(run_folder: Location, patterns: Iterable[str], marker: str,
+                      step_of: Callable[[Location], int]) -> Location | None:
     """The checkpoint folder under ``run_folder`` (matching any of ``patterns``, holding
     ``marker``) with the highest ``step_of``; None when there is none."""
-    found = [p for pat in patterns for p in Path(run_folder).glob(pat) if (p / marker).is_file()]
+    found = [p for pat in patterns for p in storage.find_dirs(run_folder, pat)
+             if storage.is_file(storage.join(p, marker))]
     return max(found, key=step_of, default=None)
 
 
-def json_step(file: Path) -> int:
+def json_step(file: Location) -> int:
     """``global_step`` of a checkpoint's JSON record (``meta.json`` / ``trainer_state.json``)."""
     try:
-        return int(json.loads(Path(file).read_text())["global_step"])
+        return int(json.loads(storage.read_bytes(file))["global_step"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InitFromError(f"train.init_from: {file}: no readable global_step ({exc})") from exc
 

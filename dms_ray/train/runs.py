@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dms_ray import tracking
+from dms_ray.data import storage
 from dms_ray.tracking import TrackingConfig
 
 MetricLogger = Callable[[Mapping[str, float], int], None]
@@ -37,7 +38,7 @@ def metric_logger(run: Any) -> MetricLogger:
     return lambda metrics, step: tracking.log_metrics(metrics, step=step)
 
 
-def end_killed_run(t: TrackingConfig, checkpoint: Path | None, record: str,
+def end_killed_run(t: TrackingConfig, checkpoint: Path | str | None, record: str,
                    tracking_uri: str | None) -> bool:
     """After the driver was stopped while workers trained: end KILLED the run whose id the
     newest ``checkpoint`` recorded (its ``record`` JSON file, key ``mlflow_run_id``) if it is
@@ -45,5 +46,5 @@ def end_killed_run(t: TrackingConfig, checkpoint: Path | None, record: str,
     before its first checkpoint stays RUNNING)."""
     if not t.enabled or checkpoint is None:
         return False
-    run_id = json.loads((Path(checkpoint) / record).read_text()).get("mlflow_run_id")
+    run_id = json.loads(storage.read_bytes(storage.join(checkpoint, record))).get("mlflow_run_id")
     return tracking.end_run_if_running(run_id, "KILLED", tracking_uri)
