@@ -125,24 +125,22 @@ def _header(rec: RunRecord) -> list[str]:
     return out
 
 
+def _short(rows: Sequence[tuple[str, tuple[str, ...]]]) -> str:
+    """Row labels without their bracketed notes, comma-joined (``none`` when empty)."""
+    return ", ".join(dict.fromkeys(label.split(" (")[0] for label, _ in rows)) or "none"
+
+
 def grid_text(cfg: ReproduceConfig) -> str:
-    """Which rows were trained, and what the full grid has that this run cut."""
-    labels = [label.split(" (")[0] for label, _ in ABLATION_ROWS]
-    gen = [label.split(" (")[0] for label, _ in ABLATION_ROWS[1:] + cfg.rescale_table[1:]
-           if cfg.on_generated(label)]
-    gen = list(dict.fromkeys(gen))
-    cut_x = [label.split(" (")[0] for label, _ in RESCALE_ROWS if (label, _) not in
-             cfg.rescale_table]
-    text = (f"Table 5 rows {', '.join(labels)} on oracle views for every backbone; on generated "
-            f"views: {', '.join(gen) or 'none'}; rescale rows ({cfg.x_backbone}): "
-            f"{', '.join(label.split(' (')[0] for label, _ in cfg.rescale_table[1:])}")
-    if cut_x or "all" not in cfg.generated_rows:
-        text += (" (cut from the full grid to fit the time: "
-                 + "; ".join(filter(None, [
-                     f"rescale rows {', '.join(cut_x)}" if cut_x else "",
-                     "generated views for the other rows"
-                     if "all" not in cfg.generated_rows else ""])) + ")")
-    return text
+    """Which rows were trained, and what of the full grid this run cut."""
+    generated = [r for r in ABLATION_ROWS[1:] + cfg.rescale_table[1:] if cfg.on_generated(r[0])]
+    cut = ([f"rescale rows {_short([r for r in RESCALE_ROWS if r not in cfg.rescale_table])}"]
+           if len(cfg.rescale_table) < len(RESCALE_ROWS) else [])
+    if "all" not in cfg.generated_rows:
+        cut.append("generated views for the other rows")
+    text = (f"Table 5 rows {_short(ABLATION_ROWS)} on oracle views for every backbone; on "
+            f"generated views: {_short(generated)}; rescale rows ({cfg.x_backbone}): "
+            f"{_short(cfg.rescale_table[1:])}")
+    return text + (f" (cut from the full grid to fit the time: {'; '.join(cut)})" if cut else "")
 
 
 STATS_NOTE = (
