@@ -290,3 +290,64 @@ def make_dirs(loc: Location) -> None:
     prefixes of the objects' names."""
     if not is_uri(loc):
         location(loc).mkdir(parents=True, exist_ok=True)
+
+
+# --------------------------------------------------------------------------------------------
+# local copies of folders that are read as files (model folders)
+# --------------------------------------------------------------------------------------------
+
+#: Where :func:`local_copy` keeps its copies (``$DMS_CACHE_DIR``, default ``~/.cache/dms-ray``).
+CACHE_ENV = "DMS_CACHE_DIR"
+_FETCHED = ".dms-ray-fetched.json"  # the listing a complete copy was made from
+
+
+def local_copy(loc: Location, kind: str = "models") -> Path:
+    """``loc`` as a local folder: a local path as it is; a URI's whole tree copied once into
+    ``$DMS_CACHE_DIR/KIND/<name>-<digest of the URI>`` and reused while the store's listing
+    (relative names, sizes, modification times) is unchanged, else fetched again. Libraries
+    that open files by path (diffusers, transformers) then read the copy. The copy is made in
+    a temporary folder beside it and renamed into place, so a reader never sees half of one;
+    two processes fetching at once each make their own and the first rename wins."""
+    import hashlib
+    import json
+    import shutil
+    import uuid
+
+    loc = location(loc)
+    if isinstance(loc, Path):
+        return loc
+    fs, path = resolve(loc)
+    infos = [i for i in fs.get_file_info(pafs.FileSelector(path, recursive=True,
+                                                           allow_not_found=True))
+             if i.type == pafs.FileType.File]
+    if not infos:
+        raise FileNotFoundError(f"{loc}: no files under this URI")
+    listing = sorted([i.path[len(path):].lstrip("/"), int(i.size or 0), int(i.mtime_ns or 0)]
+                     for i in infos)
+    root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "dms-ray") / kind
+    target = root / f"{name(loc)}-{hashlib.sha256(str(loc).encode()).hexdigest()[:12]}"
+    marker = target / _FETCHED
+    if marker.is_file() and json.loads(marker.read_text()) == listing:
+        return target
+    staging = root / f".fetch-{uuid.uuid4().hex}"
+    try:
+        for rel, _, _ in listing:
+            dst = staging.joinpath(*rel.split("/"))
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            with fs.open_input_stream(f"{path}/{rel}") as src, dst.open("wb") as out:
+                shutil.copyfileobj(src, out, 1 << 20)
+        (staging / _FETCHED).write_text(json.dumps(listing))
+        if marker.is_file() and json.loads(marker.read_text()) == listing:
+            return target  # another process finished the same copy meanwhile: keep that one
+        if target.exists():  # an older copy (the store changed since): set aside, then removed
+            old = root / f".stale-{uuid.uuid4().hex}"
+            os.replace(target, old)
+            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.replace(staging, target)
+        except OSError:  # another process put its copy there first
+            if not (marker.is_file() and json.loads(marker.read_text()) == listing):
+                raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return target

@@ -118,7 +118,7 @@ def run_conventions(cfg: GenerateConfig) -> Conventions:
     from dms_ray.generator.folders import recorded_conventions
 
     folder = model_folder(cfg.model)
-    return resolve_conventions(cfg.conventions, recorded_conventions(folder, cfg.unet or None))
+    return resolve_conventions(cfg.conventions, recorded_conventions(folder, unet_folder(cfg.unet)))
 
 
 def conventions_key(conv: Conventions, pad_to: tuple[int, ...]) -> str:
@@ -139,10 +139,19 @@ def view_keys(cfg: GenerateConfig, gen_id: str, conv: Conventions | None = None
 
 
 def model_folder(name: str) -> Path:
-    """The folder of generator ``name``: the bundled model for ``tiny``, else the path."""
+    """The folder of generator ``name``: the bundled model for ``tiny``, else the path (a URI:
+    its local copy, :func:`dms_ray.data.storage.local_copy`)."""
+    from dms_ray.data import storage
     from dms_ray.generator.model import ASSETS
 
-    return ASSETS / "tiny" if name == "tiny" else Path(name)
+    return ASSETS / "tiny" if name == "tiny" else storage.local_copy(name)
+
+
+def unet_folder(unet: str) -> str | None:
+    """A separate UNet folder as a local path (a URI: its local copy); None when there is none."""
+    from dms_ray.data import storage
+
+    return str(storage.local_copy(unet)) if unet else None
 
 
 def model_bytes(name: str, unet: str = "") -> float:
@@ -151,23 +160,27 @@ def model_bytes(name: str, unet: str = "") -> float:
     component it loads (a linked folder, a base model's, a separate ``unet``)."""
     from dms_ray.generator.folders import weight_bytes
 
-    return 2.0 * weight_bytes(model_folder(name), unet or None)
+    return 2.0 * weight_bytes(model_folder(name), unet_folder(unet))
 
 
 def generator_id(name: str, unet_path: str = "") -> str:
     """A stable id for a generator checkpoint, from its UNet files (names, sizes, first MiB),
     without loading the weights: "tiny-<digest>" or "<folder name>-<digest>" (with a separate
     ``unet_path``: that UNet's files and its folder's name)."""
+    from dms_ray.data import storage
+
     folder = model_folder(name)
+    label = "tiny" if name == "tiny" else storage.name(name)  # a URI's own name, not its copy's
     unet = folder / "unet"
     if unet_path:
         from dms_ray.generator.folders import ModelLoadError, unet_dir
 
         try:
-            unet = unet_dir(unet_path)
+            unet = unet_dir(storage.local_copy(unet_path))
         except ModelLoadError as exc:
             raise FileNotFoundError(str(exc)) from exc
-        name, folder = "", Path(unet_path).expanduser().resolve()
+        folder = storage.local_copy(unet_path).expanduser().resolve()
+        label = storage.name(unet_path) if storage.is_uri(unet_path) else folder.name
     elif not (unet / "config.json").is_file() and (unet / "unet" / "config.json").is_file():
         unet = unet / "unet"
     if not unet.is_dir():
@@ -179,7 +192,7 @@ def generator_id(name: str, unet_path: str = "") -> str:
             h.update(str(f.stat().st_size).encode())
             with f.open("rb") as fh:
                 h.update(fh.read(1 << 20))
-    return f"{'tiny' if name == 'tiny' else folder.name}-{h.hexdigest()[:12]}"
+    return f"{label}-{h.hexdigest()[:12]}"
 
 
 def existing_views(views_dir: Path | str) -> dict[tuple[str, str], str]:

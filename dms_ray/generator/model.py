@@ -464,7 +464,14 @@ def load(name_or_path: str | Path = "tiny", prediction_type: str | None = None,
          conventions: str = conv.AUTO) -> DMSModel:
     """``"tiny"`` -> the bundled tiny DMS model; any other value -> :func:`load_sd` of that path
     (with ``unet``: that DMS UNet over the folder's other components). For sampling: a plain
-    SD folder is refused unless ``widen``."""
+    SD folder is refused unless ``widen``. Either may be an object-store URI (``s3://…``): it
+    is read from its local copy (:func:`dms_ray.data.storage.local_copy`, fetched once)."""
+    from dms_ray.data import storage
+
+    if unet is not None and storage.is_uri(str(unet)):
+        unet = storage.local_copy(str(unet))
+    if str(name_or_path) != "tiny" and storage.is_uri(str(name_or_path)):
+        name_or_path = storage.local_copy(str(name_or_path))
     if str(name_or_path) == "tiny":
         path = ASSETS / "tiny"
         if not (path / DMS_FILE).is_file():
