@@ -480,3 +480,31 @@ def test_page_regenerates_from_results_json_with_paired_verdicts():
     text = readme_summary(numbers)
     assert text.startswith("Stage 2 at small scale") and "EPE All" in text
     assert "**Holds**" in text and "MDE" in text
+
+
+def test_the_hidden_pixel_ceiling_on_known_numbers():
+    """Two seeds of an r-only row and of the +ll+rr+c row with round pixel counts: 100 pixels,
+    10 occluded at EPE 4, 10 out of frame at EPE 6, 80 visible at EPE 1 (EPE All 1.8)."""
+    from dms_ray.reproduce.ceiling import baseline_shares, ceiling_table, visible_change
+    from dms_ray.reproduce.verdicts import row_runs
+
+    def run(row: str, seed: int, occ: float, vis: float) -> dict:
+        all_ = (occ * 10 + 6.0 * 10 + vis * 80) / 100
+        return {"row": row, "seed": seed, "metrics": {
+            "epe_all": all_, "n_all": 100, "epe_occ": occ, "n_occ": 10, "epe_oof": 6.0,
+            "n_oof": 10, "epe_noc": (all_ * 100 - occ * 10) / 90}}
+
+    results = {f"{row}-{s}": run(row, s, occ, vis) for s in (0, 1)
+               for row, occ, vis in (("stereonet-none-r", 4.0, 1.0),
+                                     ("stereonet-oracle-r_ll_rr_c", 2.0, 1.1))}
+    s = baseline_shares(results, "stereonet")
+    assert s["occ_pct"] == 10 and s["oof_pct"] == 10
+    assert s["share"] == pytest.approx(100 / 180)  # hidden error 40 + 60 of 180
+    assert s["ratio"] == pytest.approx(5.0 / 1.8)
+    assert s["ceiling"] == pytest.approx((100 - 1.0 * 20) / 180)  # hidden at EPE 1: 80 saved
+    assert visible_change(results, "stereonet-none-r", "stereonet-oracle-r_ll_rr_c") == \
+        pytest.approx(0.1)
+    assert visible_change(results, "stereonet-none-r", "gwcnet-none-r") != \
+        visible_change(results, "stereonet-none-r", "stereonet-none-r")  # nan: no seed shared
+    table = ceiling_table(results, row_runs(results), ["stereonet"])
+    assert "−44.4 %" in table and "+10.0 %" in table and "not run" in table

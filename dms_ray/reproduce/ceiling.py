@@ -28,6 +28,8 @@ from dms_ray.reproduce.ablation import job_for
 from dms_ray.reproduce.config import ABLATION_ROWS
 from dms_ray.reproduce.verdicts import RowRuns
 
+OPPOSITE = "opposite signs"  # EPE All and EPE Occ moved apart: no share explains it
+
 
 def _mean(values: Sequence[float]) -> float:
     vals = [v for v in values if math.isfinite(v)]
@@ -57,6 +59,28 @@ def baseline_shares(results: Mapping[str, Mapping[str, Any]], backbone: str
     return {k: _mean([p[k] for p in per_run]) for k in keys}
 
 
+def visible_epe(metrics: Mapping[str, float]) -> float:
+    """EPE over the pixels r sees (neither occluded nor out of frame) of one run's metrics."""
+    n_hidden = metrics["n_occ"] + metrics["n_oof"]
+    e_hidden = metrics["epe_occ"] * metrics["n_occ"] + metrics["epe_oof"] * metrics["n_oof"]
+    return (metrics["epe_all"] * metrics["n_all"] - e_hidden) / (metrics["n_all"] - n_hidden)
+
+
+def visible_change(results: Mapping[str, Mapping[str, Any]], base_row: str, row: str) -> float:
+    """Relative change of the mean visible-pixel EPE from ``base_row`` to ``row`` over the seeds
+    both finished (NaN when none): do the views cost accuracy where r alone supervises?"""
+    def by_seed(name: str) -> dict[int, float]:
+        return {int(r.get("seed", 0)): visible_epe(r["metrics"]) for r in results.values()
+                if r.get("row") == name and r.get("metrics", {}).get("n_all")}
+
+    a, b = by_seed(base_row), by_seed(row)
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return math.nan
+    base = sum(a[s] for s in seeds) / len(seeds)
+    return paper.relative(base, sum(b[s] for s in seeds) / len(seeds))
+
+
 def ceiling_table(results: Mapping[str, Mapping[str, Any]], runs: RowRuns,
                   backbones: Sequence[str]) -> str:
     """Per backbone, this run's r-only shares and ceiling beside the observed change with every
@@ -75,23 +99,27 @@ def ceiling_table(results: Mapping[str, Mapping[str, Any]], runs: RowRuns,
                 continue
             d_all = runs.compare(job_for(bb, src, base_views).row, row, "epe_all")
             d_occ = runs.compare(job_for(bb, src, base_views).row, row, "epe_occ")
-            changes.append(f"{paper.pct(d_all.relative)} / {paper.pct(d_occ.relative)}")
+            vis = visible_change(results, job_for(bb, src, base_views).row, row)
+            changes.append(f"{paper.pct(d_all.relative)} / {paper.pct(d_occ.relative)} / "
+                           f"{paper.pct(vis)}")
             if src == "oracle" and d_occ.relative:
                 needed = d_all.relative / d_occ.relative
         body.append([f"ours {bb}", f"{num(s['occ_pct'], 1)} / {num(s['oof_pct'], 1)}",
                      num(s["ratio"]), paper.pct(s["share"]).lstrip("+"),
-                     paper.pct(-s["ceiling"]), *changes, paper.pct(needed).lstrip("+")])
+                     paper.pct(-s["ceiling"]), *changes,
+                     paper.pct(needed).lstrip("+") if needed >= 0 else OPPOSITE])
     for ds, rows in paper.TABLE5.items():
         d_all = paper.table5_change(ds, full_label, "epe_all")
         d_occ = paper.table5_change(ds, full_label, "epe_occ")
         ratio = rows[ABLATION_ROWS[0][0]][1] / rows[ABLATION_ROWS[0][0]][0]  # EPE Occ / All
         needed = d_all / d_occ if d_occ else math.nan
         body.append([f"paper PASMnet {ds}", "–", num(ratio), "–", "–",
-                     f"{paper.pct(d_all)} / {paper.pct(d_occ)}", "–",
+                     f"{paper.pct(d_all)} / {paper.pct(d_occ)} / –", "–",
                      paper.pct(needed).lstrip("+")])
     return table(["r-only", "Occ / Oof pixels %", "EPE hidden / EPE All",
                   "hidden share of the EPE All error", "ceiling on the EPE All change",
-                  f"observed r → {full_label}, EPE All / Occ (oracle)", "(generated)",
+                  f"observed r → {full_label}, EPE All / Occ / visible (oracle)",
+                  "(generated)",
                   "ΔAll / ΔOcc (oracle): the Occ share the change needs if only Occ changed"],
                  body)
 
@@ -112,8 +140,19 @@ def ceiling_claims(results: Mapping[str, Mapping[str, Any]], runs: RowRuns,
             f"(their EPE is {s['ratio']:.2f}× EPE All); views that made them as accurate as the visible "
             f"pixels, and changed nothing else, would move EPE All by at most "
             f"{paper.pct(-s['ceiling'])}; of the paper's {full_label} EPE All changes, "
-            + _against(theirs, s["ceiling"]))
+            + _against(theirs, s["ceiling"]) + _visible_note(results, bb, full_label))
     return lines
+
+
+def _visible_note(results: Mapping[str, Mapping[str, Any]], backbone: str, label: str) -> str:
+    """How the oracle full row changed the visible pixels' EPE (where only r supervised)."""
+    views = dict(ABLATION_ROWS)[label]
+    vis = visible_change(results, job_for(backbone, "oracle", ABLATION_ROWS[0][1]).row,
+                         job_for(backbone, "oracle", views).row)
+    if not math.isfinite(vis):
+        return ""
+    return (f"; with oracle {label} the EPE of the pixels r sees changed by {paper.pct(vis)} "
+            "(mean over the paired seeds)")
 
 
 def _against(theirs: Mapping[str, float], ceiling: float) -> str:

@@ -254,7 +254,9 @@ def _ceiling(cfg: ReproduceConfig, sec: Sections, runs: RowRuns) -> list[str]:
                "backbone's r-only runs (mean over seeds). For the paper (no pixel counts) the "
                "ratio column is EPE Occ / EPE All, and the last column is the share of the "
                "EPE All error the occluded pixels would have to carry for its EPE Occ change "
-               "alone to explain its EPE All change (ΔAll / ΔOcc).")
+               "alone to explain its EPE All change (ΔAll / ΔOcc). \"visible\" is the change of the EPE "
+               "over the pixels r sees, where r alone supervised the r-only runs: the per-pixel "
+               "minimum lets the other views replace r there too.")
     out.append("")
     out.append(ceiling_table(sec.results, runs, cfg.backbones))
     return out
