@@ -1,7 +1,7 @@
 """Reproduce the DMS paper's claims at small scale and write docs/RESULTS.md.
 
     python jobs/reproduce.py --quick --output /tmp/results   # minutes: CI's smoke test
-    python jobs/reproduce.py                                  # about 100 min on 2 CPU cores
+    python jobs/reproduce.py                                  # about 65 min on 2 CPU cores
     python jobs/reproduce.py --model path/to/dms_model train_steps=300 backbones=[pasmnet]
 
 Sections: generated-view quality vs copy / SGM-warp baselines, the view ablation with oracle and

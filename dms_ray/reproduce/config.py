@@ -163,8 +163,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"mode": "quick", "num_eval": 4, "num_train_scenes": 12, "gen_steps": 4,
               "backbones": ["stereonet"], "train_steps": 15, "train_seeds": [0],
               "curve_points": 3, "middlebury_repeats": 1},
-    # The page's run, cut to fit about 100 min on an idle 2-core machine (RESULTS.md records
-    # the time it took). Measured alone, one thread: 0.23 (pasmnet, its own objective),
+    # The page's run, cut to fit the ~100 min asked for on a 2-core machine: it took 65.0 min
+    # (RESULTS.md records the time). Measured alone, one thread: 0.23 (pasmnet, its own objective),
     # 0.09 (stereonet), 0.14 (gwcnet) s per step; two workers side by side run about 1.6x
     # slower each. 5 seeds x (4 oracle rows + the generated +ll+rr+c row) x 3 backbones at
     # 400 steps, plus the convergence check's r-only runs at 800: 90 runs, about 11 000
