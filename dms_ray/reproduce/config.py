@@ -163,16 +163,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     "quick": {"mode": "quick", "num_eval": 4, "num_train_scenes": 12, "gen_steps": 4,
               "backbones": ["stereonet"], "train_steps": 15, "train_seeds": [0],
               "curve_points": 3, "middlebury_repeats": 1},
-    # The page's run, cut to fit the ~100 min asked for on a 2-core machine: it took 65.0 min
-    # (RESULTS.md records the time). Measured alone, one thread: 0.23 (pasmnet, its own objective),
-    # 0.09 (stereonet), 0.14 (gwcnet) s per step; two workers side by side run about 1.6x
-    # slower each. 5 seeds x (4 oracle rows + the generated +ll+rr+c row) x 3 backbones at
-    # 400 steps, plus the convergence check's r-only runs at 800: 90 runs, about 11 000
-    # worker-seconds (90 min on two workers). Cut from the full grid (all rows on both view
-    # sources, every rescale row: 160 runs, over 3 h): generated views for +ll+rr and +c,
+    # The page's run, cut to fit the ~100 min asked for on a 2-core machine; it took 65.0 min
+    # (RESULTS.md records the time; 6 896 worker-seconds). Measured alone, one thread: 0.23
+    # (pasmnet, its own objective), 0.09 (stereonet), 0.14 (gwcnet) s per step. 5 seeds x
+    # (4 oracle rows + the generated +ll+rr+c row) x 3 backbones at 400 steps, plus the
+    # convergence check's r-only runs at 800: 90 runs. Cut from the full grid (all rows on both
+    # view sources, every rescale row: 160 runs, over 3 h): generated views for +ll+rr and +c,
     # and the rescale rows other than X=1 and X=2, which share the +ll+rr and +c runs. 250
     # steps was too short: twice the steps lowered the r-only EPE All by 11.7 % (pasmnet) and
-    # 16.4 % (gwcnet) in the last run.
+    # 16.4 % (gwcnet) in the run before.
     "full": {"mode": "full", "train_steps": 400, "generated_rows": ["+ll+rr+c"],
              "rescale_rows": ["X=1 (s=-1, 2)", "X=2 (s=1/2)"]},
 }
