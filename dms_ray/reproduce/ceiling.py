@@ -1,20 +1,23 @@
 """How far EPE All can move when the extra views help only where the source cannot see.
 
-The DMS views supervise the pixels the right view does not see (occluded or out of frame,
-the paper's Sec. 3): the per-pixel minimum picks another view only there. If training with
-them made the occluded pixels exactly as accurate as the visible ones and changed nothing
-else, EPE All would fall by
+The DMS views are meant for the pixels the right view does not see (occluded or out of frame,
+the paper's Sec. 3): there r has no correct match and another view can have one. If training
+with them made those pixels exactly as accurate as the visible ones and changed nothing else,
+EPE All would fall by
 
     ceiling = (E_hidden − EPE_visible · N_hidden) / (EPE All · N_all)
 
 of the r-only run's EPE All, where hidden = occluded ∪ out of frame (disjoint masks here,
 ``dms_ray.data.synthetic.masks_for``), E_hidden = EPE Occ · N_occ + EPE Oof · N_oof and
 EPE_visible is the mean over the other pixels. ``share`` = E_hidden / (EPE All · N_all) is the
-hidden pixels' part of the error.
+hidden pixels' part of the error. The minimum does not stop at the hidden pixels: it lets the
+other views replace r wherever their error is lower, so :func:`visible_change` measures what
+the views did to the pixels r sees.
+
 The paper's side has no pixel counts; what its Table 5 does give is ΔAll / ΔOcc (relative
-changes): the share of the EPE All error the occluded pixels would have to carry for the
-change in EPE Occ alone to explain the change in EPE All. These are measurements of the run's own r-only
-rows, a bound on what the views could buy on this data, not a claim about KITTI.
+changes): the share of the EPE All error the occluded pixels would have to carry for the change
+in EPE Occ alone to explain the change in EPE All. These are measurements of the run's own
+r-only rows, a bound on what the views could buy on this data, not a claim about KITTI.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ def baseline_shares(results: Mapping[str, Mapping[str, Any]], backbone: str
         total = m["epe_all"] * m["n_all"]
         n_hidden = m["n_occ"] + m["n_oof"]
         e_hidden = m["epe_occ"] * m["n_occ"] + m["epe_oof"] * m["n_oof"]
-        visible = (total - e_hidden) / (m["n_all"] - n_hidden)
+        visible = visible_epe(m)
         per_run.append({
             "occ_pct": 100 * m["n_occ"] / m["n_all"], "oof_pct": 100 * m["n_oof"] / m["n_all"],
             "ratio": e_hidden / n_hidden / m["epe_all"], "share": e_hidden / total,
