@@ -168,10 +168,14 @@ def test_sweep_keeps_s3_data_and_views_uris_through_to_its_trials(data, tmp_path
 
 
 @pytest.mark.ray
-def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_resumes_from_them(data, s3_env):
+def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_a_sweep_trains_from_it(
+        data, s3_env, tmp_path):
     """``jobs/train_depth.py`` on a local Ray cluster (1 node, 2 CPUs) whose nodes have the
     S3 settings: Ray Train's storage is the output's bucket (``storage_filesystem``), and the
-    same command with one more step resumes from the checkpoint Ray Train stored there."""
+    same command with one more step resumes from the checkpoint Ray Train stored there. Then
+    ``jobs/sweep.py`` on the same cluster: a Tune trial trains from the bucket's shards and
+    views (one trial, r+ll+rr+c) and records the URIs it read."""
+    import mlflow
     from local_cluster import LocalCluster
 
     out = f"{S3}/runs/ray"
@@ -189,8 +193,24 @@ def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_resumes_from_them(dat
             log, _ = job.communicate(timeout=300)
             assert job.returncode == 0, log
             results.append(json.loads(storage.read_bytes(f"{out}/result.json")))
+        mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+        sweep = cluster.run_job([
+            "jobs/sweep.py", "--config", "conf/sweep/debug.yaml", "--output", str(tmp_path / "sw"),
+            "--tracking-uri", mlflow_uri, "--no-compare", f"data.path={data['s3_shards']}",
+            f"data.views={data['s3_gen']}", "space.backbone=[stereonet]",
+            "space.views=[[r, ll, rr, c]]", "depth.train.max_steps=2",
+            "depth.train.eval_every=2"])
+        log, _ = sweep.communicate(timeout=300)
+        assert sweep.returncode == 0, log
     finally:
         cluster.stop()
+    (run_dir,) = (tmp_path / "sw").glob("debug_*")
+    (trial,) = json.loads((run_dir / "summary.json").read_text())["trials"]
+    assert trial["status"] == "finished"
+    params = mlflow.MlflowClient(mlflow_uri).get_run(trial["run_id"]).data.params
+    # the generation job's OUTPUT named, its views/ folder used (as stage 2 does)
+    assert (params["data"], params["views_dir"]) == (data["s3_shards"], f"{data['s3_gen']}/views")
+    assert params["views"] == "r,ll,rr,c"
     first, again = results
     assert (first["start_step"], first["global_step"]) == (0, 2)
     assert (again["start_step"], again["global_step"]) == (2, 3)

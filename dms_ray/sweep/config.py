@@ -47,7 +47,8 @@ class SyntheticConfig:
 @dataclass(frozen=True)
 class SweepDataConfig:
     """path: stereo shards ("" = the depth config's, else a rendered synthetic set); views:
-    ``oracle``, a generated-view folder, ``generated`` (= ``OUTPUT/generated/views``) or ""
+    ``oracle``, a generated-view folder (or the generation job's OUTPUT holding it as
+    ``views/``), ``generated`` (= ``OUTPUT/generated/views``) or ""
     (= the depth config's). Both may be object-store URIs (``s3://…``), passed to every
     trial as given (:func:`resolve_location`)."""
 

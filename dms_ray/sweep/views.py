@@ -55,6 +55,9 @@ def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Location, str
         views = str(root / "generated" / "views")
     elif views != ORACLE:
         views = resolve_location(views)
+        if storage.is_dir(views) and not storage.list_files(views) \
+                and storage.is_dir(storage.join(views, "views")):
+            views = str(storage.join(views, "views"))  # a generation job's OUTPUT, as stage 2
     return stereo, views
 
 
