@@ -14,6 +14,7 @@ from dms_ray.data.shards import STEREO_SCHEMA, encode_sample, read_table
 from dms_ray.data.synthetic import SceneConfig, render_scene
 from dms_ray.data.synthetic_set import to_stereo_sample
 from dms_ray.distributed.generate import run_generate
+from dms_ray.generate.outputs import INDEX_NAME
 from dms_ray.generate.plan import GenerateConfig
 
 pytestmark = pytest.mark.ray
@@ -183,7 +184,8 @@ def test_disk_full_becomes_error_rows_and_the_summary_still_adds_up(ray_cluster,
     out = tmp_path / "out"
     s = run_generate(_cfg(folder, out, small_model, pictures=0, batch_size=1), progress=False)
     assert s.failed > 0 and s.written > 0 and s.written + s.failed == s.inputs == 10
-    assert not list(tiny_views_disk.glob(".*")), "a failed write left its temporary file"
+    assert not [p for p in tiny_views_disk.glob(".*") if p.name != INDEX_NAME], \
+        "a failed write left its temporary file"
     on_disk = read_table(out / "views", columns=["sample_id", "view"])
     assert on_disk.num_rows == s.views == 3 * s.written
     errors = read_table(out / "errors").to_pylist()

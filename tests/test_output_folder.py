@@ -136,3 +136,23 @@ def test_the_key_index_follows_the_duplicate_cleanup(tmp_path):
     assert scan_views(views, {"ll": "new"}) == (
         [], 0, {("s1", "ll"): "new", ("s2", "ll"): "new"})
     assert views_on_disk(views) == {("s1", "ll"): ["new"], ("s2", "ll"): ["new"]}
+
+
+def test_a_key_index_that_cannot_be_written_costs_nothing_but_the_next_full_read(tmp_path,
+                                                                                 monkeypatch):
+    from dms_ray.data import storage
+    from dms_ray.generate import outputs
+    from dms_ray.generate.outputs import INDEX_NAME, scan_views
+
+    views = tmp_path / "views"
+    write_part(views, [_row("s1", "ll")])
+    real = storage.write_parquet
+
+    def full_disk(table, loc):
+        if str(loc).endswith(INDEX_NAME):
+            raise OSError(28, "No space left on device")
+        real(table, loc)
+
+    monkeypatch.setattr(outputs.storage, "write_parquet", full_disk)
+    assert scan_views(views, {"ll": "k"}) == ([], 0, {("s1", "ll"): "k"})
+    assert not (views / INDEX_NAME).exists()

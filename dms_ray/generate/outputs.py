@@ -21,6 +21,7 @@ import csv
 import hashlib
 import io
 import json
+import logging
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -31,6 +32,8 @@ import pyarrow.dataset as pads
 from dms_ray.data import storage
 from dms_ray.data.shards import VIEW_SCHEMA
 from dms_ray.data.storage import Location
+
+log = logging.getLogger(__name__)
 
 ERROR_SCHEMA = pa.schema([("sample_id", pa.string()), ("stage", pa.string()), ("message", pa.string())])
 
@@ -213,8 +216,12 @@ def scan_views(views_dir: Location, keys: dict[str, str] | None = None
         else:
             storage.delete(f)
     if new or rewritten or quarantined or len(cached) != len(infos):
-        _write_index(views_dir, [(base, stamp, here) for (_, base, stamp), (_, here)
-                                 in zip(infos, rows) if base not in rewritten])
+        try:
+            _write_index(views_dir, [(base, stamp, here) for (_, base, stamp), (_, here)
+                                     in zip(infos, rows) if base not in rewritten])
+        except OSError as exc:  # a cache: a full disk costs the next scan a full read, no more
+            log.warning("%s: the key index was not written (%s); the next scan reads every "
+                        "part", views_dir, exc)
     return quarantined, removed, have
 
 
