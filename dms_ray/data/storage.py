@@ -144,11 +144,20 @@ def list_files(folder: Location, suffix: str = ".parquet") -> list[Location]:
         if not folder.is_dir():
             return []
         return sorted(p for p in folder.glob(f"*{suffix}") if not p.name.startswith("."))
+    return [loc for loc, _, _ in list_stamped(folder, suffix)]
+
+
+def list_stamped(folder: Location, suffix: str = ".parquet"
+                 ) -> list[tuple[Location, int, int]]:
+    """:func:`list_files` with each file's size and modification time (ns; 0 where the store
+    gives none), from the one listing (on an object store the LIST response carries both: no
+    request per file); a local folder is listed through pyarrow's filesystem too."""
     fs, path = resolve(folder)
     infos = fs.get_file_info(pafs.FileSelector(path, allow_not_found=True))
-    names = sorted(i.base_name for i in infos if i.type == pafs.FileType.File
-                   and i.base_name.endswith(suffix) and not i.base_name.startswith("."))
-    return [join(folder, n) for n in names]
+    files = sorted((i.base_name, int(i.size or 0), int(i.mtime_ns or 0)) for i in infos
+                   if i.type == pafs.FileType.File and i.base_name.endswith(suffix)
+                   and not i.base_name.startswith("."))
+    return [(join(folder, n), size, mtime) for n, size, mtime in files]
 
 
 def find_dirs(folder: Location, pattern: str) -> list[Location]:

@@ -239,16 +239,9 @@ Stamp = tuple[int, int]  # (size in bytes, modification time in ns; 0 where the 
 
 
 def _part_infos(views_dir: Location) -> list[tuple[Location, str, Stamp]]:
-    """(part, its name, its stamp) of every part, in name order, from one listing (on an
-    object store the LIST response carries size and time: no request per part)."""
-    import pyarrow.fs as pafs
-
-    fs, path = storage.resolve(views_dir)
-    infos = fs.get_file_info(pafs.FileSelector(path, allow_not_found=True))
-    parts = sorted((i.base_name, (int(i.size or 0), int(i.mtime_ns or 0))) for i in infos
-                   if i.type == pafs.FileType.File and i.base_name.endswith(".parquet")
-                   and not i.base_name.startswith("."))
-    return [(storage.join(views_dir, base), base, stamp) for base, stamp in parts]
+    """(part, its name, its stamp) of every part, in name order, from one listing."""
+    return [(f, storage.name(f), (size, mtime))
+            for f, size, mtime in storage.list_stamped(views_dir)]
 
 
 def _read_index(views_dir: Location, infos: list[tuple[Location, str, Stamp]]

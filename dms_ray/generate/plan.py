@@ -175,11 +175,12 @@ def generator_id(name: str, unet_path: str = "") -> str:
     if unet_path:
         from dms_ray.generator.folders import ModelLoadError, unet_dir
 
+        copy = storage.local_copy(unet_path)  # the path itself, or a URI's copy (one fetch)
         try:
-            unet = unet_dir(storage.local_copy(unet_path))
+            unet = unet_dir(copy)
         except ModelLoadError as exc:
             raise FileNotFoundError(str(exc)) from exc
-        folder = storage.local_copy(unet_path).expanduser().resolve()
+        folder = copy.expanduser().resolve()
         label = storage.name(unet_path) if storage.is_uri(unet_path) else folder.name
     elif not (unet / "config.json").is_file() and (unet / "unet" / "config.json").is_file():
         unet = unet / "unet"
