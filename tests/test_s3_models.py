@@ -39,6 +39,13 @@ def test_a_model_uri_is_copied_once_and_again_only_when_the_store_changes(model_
     assert again == copy and (again / "NOTES.txt").read_bytes() == b"a new file in the store"
     assert not [p for p in (tmp_path / "models").iterdir() if p.name.startswith(".")]
     storage.delete(f"{model_uri}/NOTES.txt")
+    # an object key whose part is not a plain name is refused before anything is written
+    # (pyarrow already folds "a/../b" when writing, so a backslash part stands in for it here)
+    storage.write_bytes(f"s3://{BUCKET}/models/odd/config.json", b"{}")
+    storage.write_bytes(f"s3://{BUCKET}/models/odd/..\\..\\escape.txt", b"x")
+    with pytest.raises(ValueError, match="not a plain name"):
+        storage.local_copy(f"s3://{BUCKET}/models/odd")
+    assert not list(tmp_path.rglob("*escape.txt")) and not list((tmp_path / "models").glob("odd-*"))
     with pytest.raises(FileNotFoundError, match="no files"):
         storage.local_copy(f"s3://{BUCKET}/models/nothing-here")
 

@@ -333,6 +333,10 @@ def local_copy(loc: Location, kind: str = "models") -> Path:
         raise FileNotFoundError(f"{loc}: no files under this URI")
     listing = sorted([i.path[len(path):].lstrip("/"), int(i.size or 0), int(i.mtime_ns or 0)]
                      for i in infos)
+    for rel, _, _ in listing:  # an object's key never leads outside the copy
+        if any(part in ("", ".", "..") or "\\" in part or "\0" in part
+               for part in rel.split("/")):
+            raise ValueError(f"{loc}: object {rel!r} has a path part that is not a plain name")
     root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "dms-ray") / kind
     target = root / f"{name(loc)}-{hashlib.sha256(str(loc).encode()).hexdigest()[:12]}"
     marker = target / _FETCHED
