@@ -33,6 +33,7 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ from dms_ray.distributed.cluster import (
     node_resources,
     use_gpus,
 )
+from dms_ray.distributed.feed import FeedSource, UnitFeed
 from dms_ray.generate.inputs import bundled_sample_shards, detect_dataset, list_shard_input
 from dms_ray.generate.lease import acquire
 from dms_ray.generate.outputs import (
@@ -72,6 +74,10 @@ from dms_ray.generate.progress import Progress
 from dms_ray.generate.stages import PrepareUnits, ViewWriter, unit_rows
 
 log = logging.getLogger(__name__)
+
+#: Units the driver puts into the feed per call: the first ones can sample while it sends the
+#: rest, without one round trip per unit.
+FEED_CHUNK = 512
 
 
 def cpu_actors_per_node(free_cpus: float, units_per_node: int, memory: float = 0.0,
@@ -177,29 +183,47 @@ def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
     _prepare_output(cfg, output)
     if not ray.is_initialized():
         ray.init(log_to_driver=False)
-    t0 = time.perf_counter()
+    t0, began = time.perf_counter(), time.time()
     # 2. list the input (a bundled sample is first written as shards beside the output)
     pixels: dict[str, int] = {}  # H x W per sample where the shard rows say (units by cost)
     ids, sources, loader, list_errors = _list_input(cfg, output, pixels)
     n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
-    # 3. resume: keep only what is missing for these parameters
-    plan, gen_id, keys, before = _plan(cfg, output, ids, list_errors)
-    todo = list(plan.todo)
-    units = work_units(todo, cfg.batch_size, pixels if all(pixels.get(s) for s in todo) else None)
-    log.info("%d inputs: %d to do in %d unit(s), %d already written", plan.inputs, len(plan.todo),
-             len(units), len(plan.skipped))
-    # 4.-5. the Ray Data plan, run
+    gen_id = generator_id(cfg.model, cfg.unet)
+    keys = view_keys(cfg, gen_id, run_conventions(cfg))
+    # the actors start (and load the model) now, while the driver scans OUTPUT and plans
+    pipeline = None
+    if cfg.start_actors == "early" and ids:
+        pipeline = _Pipeline(cfg, loader, gen_id, keys, -(-len(ids) // cfg.batch_size), progress)
+    try:
+        # 3. resume: keep only what is missing for these parameters
+        plan, before = _plan(cfg, output, ids, list_errors, gen_id, keys)
+        todo = list(plan.todo)
+        units = work_units(todo, cfg.batch_size,
+                           pixels if all(pixels.get(s) for s in todo) else None)
+        log.info("%d inputs: %d to do in %d unit(s), %d already written", plan.inputs,
+                 len(plan.todo), len(units), len(plan.skipped))
+        if units and pipeline is None:
+            pipeline = _Pipeline(cfg, loader, gen_id, keys, len(units), progress)
+        if pipeline is not None:  # 4.-5. the Ray Data plan runs as its units arrive
+            pipeline.put(units, plan.todo, sources, frozenset(todo[: cfg.pictures]))
+    except BaseException:
+        if pipeline is not None:  # a planning error ends the started pipeline, then propagates
+            pipeline.close()
+            pipeline.wait(began)
+        raise
+    if pipeline is not None:
+        pipeline.close()
+    plan_s = time.perf_counter() - t0
     status: dict[str, dict[str, Any]] = {}
     aborted = ""
     stages: dict[str, float] = {}
-    if units:
-        status, aborted, stages = _run_pipeline(cfg, plan, units, sources, loader, gen_id, keys,
-                                                progress, t0)
+    if pipeline is not None:
+        status, aborted, stages = pipeline.wait(began)
     # 6. the account, from what is on disk
     t_account = time.perf_counter()
     summary, errors = account(output, plan, keys, before, status, n_inputs, aborted)
     summary.seconds = time.perf_counter() - t0
-    summary.stages = {**stages, "account_s": time.perf_counter() - t_account}
+    summary.stages = {**stages, "plan_s": plan_s, "account_s": time.perf_counter() - t_account}
     summary.conventions = run_conventions(cfg).describe(cfg.pad_to)
     write_errors(output, errors)
     summary.write(output)
@@ -279,14 +303,11 @@ def _list_input(cfg: GenerateConfig, output: Location, pixels: dict[str, int]
 
 
 def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
-          list_errors: list[dict[str, str]]
-          ) -> tuple[Plan, str, dict[str, str], dict[tuple[str, str], str]]:
-    """(the plan of what is missing, the generator id, each view's params key, the views on
-    disk before this run); writes ``manifest.json`` and ``config.yaml``."""
+          list_errors: list[dict[str, str]], gen_id: str, keys: dict[str, str]
+          ) -> tuple[Plan, dict[tuple[str, str], str]]:
+    """(the plan of what is missing, the views on disk before this run); writes
+    ``manifest.json`` and ``config.yaml``."""
     views_dir = storage.join(output, "views")
-    gen_id = generator_id(cfg.model, cfg.unet)
-    conventions = run_conventions(cfg)
-    keys = view_keys(cfg, gen_id, conventions)
     # one scan: foreign parts quarantined, a duplicate keeps this recipe's row, what is there
     quarantined, dupes, before = scan_views(views_dir, keys)
     for row in quarantined:
@@ -296,63 +317,90 @@ def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
     plan = plan_work(ids, keys, before, cfg.overwrite, output)
     plan.errors = quarantined + list_errors
     manifest = {"generator": gen_id, "model": cfg.model, "unet": cfg.unet,
-                "conventions": conventions.describe(cfg.pad_to),
+                "conventions": run_conventions(cfg).describe(cfg.pad_to),
                 "views": {n: s.position for n, s in cfg.specs.items()},
                 "steps": cfg.steps, "scheduler": cfg.scheduler, "seed": cfg.seed, "params_keys": keys}
     storage.write_bytes(storage.join(output, "manifest.json"),
                         json.dumps(manifest, indent=2).encode())
     storage.write_bytes(storage.join(output, "config.yaml"), dump_yaml(cfg).encode())
-    return plan, gen_id, keys, before
+    return plan, before
 
 
-def _run_pipeline(cfg: GenerateConfig, plan: Plan, units: list[list[str]], sources: dict[str, Any],
-                  loader: Any, gen_id: str, keys: dict[str, str], progress: bool, t0: float
-                  ) -> tuple[dict[str, dict[str, Any]], str, dict[str, float]]:
-    """Build the Ray Data plan (one block per work unit: decode tasks, then the actor pool),
-    run it and stream the status rows back: (status by sample, why the pipeline stopped early
-    or "", stage seconds)."""
-    n_actors, res = plan_actors(cfg, node_resources(), len(units), model_bytes(cfg.model, cfg.unet))
-    threads = actor_threads(cfg, res, pinned_threads())
-    log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
-    if not sys.stderr.isatty():  # ray job logs, CI, a file: the job's one line per interval
-        ray.data.DataContext.get_current().enable_progress_bars = False
-        log.info("the actors are starting; Ray logs an 'E ... core_worker.cc' line saying their "
-                 "constructor arguments are in the object store: a notice, not an error (the "
-                 "job holds those arguments until it ends)")
-    picture_ids = frozenset(list(plan.todo)[: cfg.pictures])
-    # each block carries its own unit's ids, views and sources: a task gets nothing else
-    ds = ray.data.from_items(unit_rows(units, plan.todo, sources), override_num_blocks=len(units))
-    ds = ds.map_batches(PrepareUnits(loader), batch_size=None, num_cpus=cfg.decode_cpus)
-    # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
-    # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready
-    # took both units of a 2-unit job and the idle second actor was released)
-    calls = calls_per_actor(len(units), n_actors)
-    ds = ds.map_batches(
-        ViewWriter, fn_constructor_args=(cfg, picture_ids, None, gen_id, threads, keys),
-        batch_format="pyarrow", batch_size=None,
-        compute=ray.data.ActorPoolStrategy(
-            size=n_actors, max_concurrent_calls_per_actor=calls, max_tasks_in_flight_per_actor=calls,
-            enable_true_multi_threading=True),
-        **res,
-    )
-    # run, streaming status rows back to the driver (a unit run twice reports twice)
-    status: dict[str, dict[str, Any]] = {}
-    aborted = ""
-    bar = Progress(len(plan.todo), "generate", enabled=progress)
-    started = time.time()
-    stages = {"plan_s": time.perf_counter() - t0}
-    try:
-        for batch in ds.iter_batches(batch_format="pyarrow", batch_size=None):
-            for row in batch.to_pylist():
-                if row["sample_id"] not in status:
-                    bar.update(1)
-                status[row["sample_id"]] = row
-    except Exception as exc:  # the pipeline itself failed: account for what is on disk
-        aborted = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-        log.error("generation pipeline stopped: %s", exc)
-    bar.close()
-    stages.update(stage_seconds(status.values(), started, time.time()))
-    return status, aborted, stages
+class _Pipeline:
+    """The Ray Data plan (a streaming read of a :class:`UnitFeed`, decode tasks, the actor pool),
+    run by a driver thread from the moment it is built: the actors start and load the model
+    while the driver plans, and each unit samples as soon as it is fed (:mod:`.feed`).
+
+    ``units`` sizes the actor pool (:func:`plan_actors`): the known count, or before the plan
+    the input's sample count over ``batch_size``."""
+
+    def __init__(self, cfg: GenerateConfig, loader: Any, gen_id: str, keys: dict[str, str],
+                 units: int, progress: bool) -> None:
+        n_actors, res = plan_actors(cfg, node_resources(), units, model_bytes(cfg.model, cfg.unet))
+        threads = actor_threads(cfg, res, pinned_threads())
+        log.info("%d actor(s), each %s, %d torch thread(s)", n_actors, res, threads)
+        if not sys.stderr.isatty():  # ray job logs, CI, a file: the job's one line per interval
+            ray.data.DataContext.get_current().enable_progress_bars = False
+            log.info("the actors are starting; Ray logs an 'E ... core_worker.cc' line saying "
+                     "their constructor arguments are in the object store: a notice, not an "
+                     "error (the job holds those arguments until it ends)")
+        self.feed = UnitFeed.remote()
+        self.fed = 0
+        # each block is one fed unit: its own ids, views, sources and picture choice
+        ds = ray.data.read_datasource(FeedSource(self.feed), num_cpus=0)
+        ds = ds.map_batches(PrepareUnits(loader), batch_size=None, num_cpus=cfg.decode_cpus)
+        # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
+        # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready
+        # took both units of a 2-unit job and the idle second actor was released)
+        calls = calls_per_actor(units, n_actors)
+        self.ds = ds.map_batches(
+            ViewWriter, fn_constructor_args=(cfg, frozenset(), None, gen_id, threads, keys),
+            batch_format="pyarrow", batch_size=None,
+            compute=ray.data.ActorPoolStrategy(
+                size=n_actors, max_concurrent_calls_per_actor=calls,
+                max_tasks_in_flight_per_actor=calls, enable_true_multi_threading=True),
+            **res,
+        )
+        self.status: dict[str, dict[str, Any]] = {}
+        self.aborted = ""
+        self.bar = Progress(0, "generate", enabled=progress)
+        self.started = time.time()
+        self.thread = threading.Thread(target=self._run, name="dms-pipeline", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        """Stream the status rows back (a unit run twice reports twice)."""
+        try:
+            for batch in self.ds.iter_batches(batch_format="pyarrow", batch_size=None):
+                for row in batch.to_pylist():
+                    if row["sample_id"] not in self.status:
+                        self.bar.update(1)
+                    self.status[row["sample_id"]] = row
+        except Exception as exc:  # the pipeline itself failed: account for what is on disk
+            self.aborted = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            log.error("generation pipeline stopped: %s", exc)
+
+    def put(self, units: list[list[str]], todo: dict[str, list[str]], sources: dict[str, Any],
+            pictures: frozenset[str]) -> None:
+        """Feed ``units`` (numbered on from the units fed before), a chunk at a time."""
+        self.bar.set_total(self.bar.total + sum(len(u) for u in units))
+        for i in range(0, len(units), FEED_CHUNK):
+            rows = unit_rows(units[i:i + FEED_CHUNK], todo, sources, pictures, self.fed)
+            self.fed += len(rows)
+            ray.get(self.feed.put.remote(rows))
+
+    def close(self) -> None:
+        """No more units: the pipeline ends once the fed ones are done."""
+        ray.get(self.feed.close.remote())
+
+    def wait(self, began: float) -> tuple[dict[str, dict[str, Any]], str, dict[str, float]]:
+        """(status by sample, why the pipeline stopped early or "", stage seconds; times to the
+        first written view and to the actors' start measured from ``began``)."""
+        self.thread.join()
+        self.bar.close()
+        ray.kill(self.feed)
+        stages = stage_seconds(self.status.values(), self.started, time.time(), began)
+        return self.status, self.aborted, stages
 
 
 def account(output: Location, plan: Plan, keys: dict[str, str], before: dict[tuple[str, str], str],

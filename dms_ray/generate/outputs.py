@@ -288,9 +288,12 @@ def write_errors(output: Location, errors: list[dict[str, str]]) -> None:
     storage.write_bytes(storage.join(folder, "errors.csv"), buf.getvalue().encode())
 
 
-def stage_seconds(rows: Iterable[dict[str, Any]], started: float, ended: float) -> dict[str, float]:
+def stage_seconds(rows: Iterable[dict[str, Any]], started: float, ended: float,
+                  began: float | None = None) -> dict[str, float]:
     """Where the pipeline's time went, from the status rows (the last run of each sample) and
-    the wall-clock times (``time.time()``) the pipeline started and ended.
+    the wall-clock times (``time.time()``) the pipeline started and ended; with ``began`` (when
+    the job began) also ``first_view_s``, from then until the first unit's views were written,
+    and ``actors_ready_s``, until the actors were ready (averaged).
 
     Sums over the rows for :data:`TIMING_FIELDS` (CPU seconds of the decode tasks, of the actors'
     sampling, PNG encoding and writes); per actor (averaged): ``actor_start_s`` from the
@@ -312,6 +315,13 @@ def stage_seconds(rows: Iterable[dict[str, Any]], started: float, ended: float) 
         sampler_idle_s=sum(max(0.0, ended - max(a["ready"], started) - a["busy"])
                            for a in actors.values()) / n,
     )
+    if began is not None:
+        written = [float(r["ended_at"]) for r in rows if r.get("status") == "written"
+                   and r.get("ended_at")]
+        if written:
+            out["first_view_s"] = max(0.0, min(written) - began)
+        if actors:
+            out["actors_ready_s"] = sum(max(0.0, a["ready"] - began) for a in actors.values()) / n
     return out
 
 

@@ -63,6 +63,10 @@ class GenerateConfig:
     cpus_per_actor: Literal["auto"] | float = "auto"
     decode_cpus: float = 0.5  # CPU of each decode task (kept free beside the actors)
     threads: int = 0  # torch threads of each actor (0 = its CPUs, rounded up)
+    # early: start the actors (their model load inside) once the input is listed, while the
+    # driver scans OUTPUT and plans; after_plan: only once the plan has work (a re-run with
+    # nothing left to do then starts no actor and holds no GPU)
+    start_actors: Literal["early", "after_plan"] = "early"
     limit: int = 0  # 0 = all samples
     png_tree: bool = False  # also write OUTPUT/png/<view>/<sample_id>.png
     pictures: int = 4  # contact sheets for the first N samples (0 = none)
@@ -142,7 +146,7 @@ def model_folder(name: str) -> Path:
     """The folder of generator ``name``: the bundled model for ``tiny``, else the path (a URI:
     its local copy, :func:`dms_ray.data.storage.local_copy`)."""
     from dms_ray.data import storage
-    from dms_ray.generator.model import ASSETS
+    from dms_ray.generator.folders import ASSETS
 
     return ASSETS / "tiny" if name == "tiny" else storage.local_copy(name)
 
@@ -293,6 +297,8 @@ FLAGS = (
     Flag("scheduler", "ddim, ddpm (the paper's), dpmpp (DPM-Solver++ 2M) or unipc (UniPC); "
          "see the model card for the tiny model's solver study"),
     Flag("seed", "base seed; each (sample, view) derives its own"), Flag("limit", "only the first N samples"),
+    Flag("start_actors", "early (start the actors and their model load while the driver plans) "
+         "or after_plan (only once the plan has work)"),
     Flag("png_tree", "also write OUTPUT/png/<view>/<sample_id>.png", switch=True),
     Flag("strict", "exit 1 when any sample failed", switch=True),
     Flag("overwrite", "replace earlier outputs", switch=True),

@@ -34,6 +34,13 @@ class Progress:
 
             self._bar = tqdm(total=total, desc=desc, unit=unit)
 
+    def set_total(self, total: int) -> None:
+        """The total, once it is known (the job's bar starts before its plan is complete)."""
+        self.total = total
+        if self._bar is not None:
+            self._bar.total = total
+            self._bar.refresh()
+
     def update(self, n: int = 1) -> None:
         self.done += n
         if self._bar is not None:

@@ -22,7 +22,7 @@ from dms_ray.data.shards import StereoSample
 RAW_SCHEMA = pa.schema([
     ("sample_id", pa.string()), ("views_todo", pa.list_(pa.string())), ("error", pa.string()),
     ("height", pa.int32()), ("width", pa.int32()), ("left", pa.binary()), ("right", pa.binary()),
-    ("disp_left", pa.binary()),
+    ("disp_left", pa.binary()), ("picture", pa.bool_()),  # picture: make its contact sheets
 ])
 
 

@@ -88,13 +88,16 @@ def worker_name() -> str:
 
 
 def unit_rows(units: list[list[str]], todo: Mapping[str, list[str]],
-              sources: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """One dataset row per work unit, carrying only that unit's work: ``{"unit": i, "work":
-    pickled [(sample_id, views to do, source), ...]}``. A decode task thus receives its own
-    unit and nothing else (a function closing over every sample's source pickled to 137 MB at
-    10^6 samples, deserialised by every task). Pickle: the rows pass only between this job's
-    driver and its tasks."""
-    return [{"unit": i, "work": pickle.dumps([(sid, list(todo[sid]), sources[sid]) for sid in ids])}
+              sources: Mapping[str, Any], pictures: frozenset[str] = frozenset(),
+              start: int = 0) -> list[dict[str, Any]]:
+    """One dataset row per work unit, carrying only that unit's work: ``{"unit": start + i,
+    "work": pickled [(sample_id, views to do, source), ...], "pictures": [its ids in
+    pictures]}``. A decode task thus receives its own unit and nothing else (a function
+    closing over every sample's source pickled to 137 MB at 10^6 samples, deserialised by
+    every task). Pickle: the rows pass only between this job's driver and its tasks."""
+    return [{"unit": start + i,
+             "work": pickle.dumps([(sid, list(todo[sid]), sources[sid]) for sid in ids]),
+             "pictures": [sid for sid in ids if sid in pictures]}
             for i, ids in enumerate(units)]
 
 
@@ -112,11 +115,13 @@ class PrepareUnits:
     def __call__(self, batch: dict[str, Any]) -> pa.Table:
         t0 = time.perf_counter()
         rows = []
-        for blob in batch["work"]:
+        for k, blob in enumerate(batch["work"]):
             work = pickle.loads(blob)
             todo = {sid: views for sid, views, _ in work}
             sources = {sid: source for sid, _, source in work}
-            rows.extend(self._unit([sid for sid, _, _ in work], todo, sources))
+            wanted = set(batch["pictures"][k]) if "pictures" in batch else set()
+            rows.extend({**row, "picture": row["sample_id"] in wanted}
+                        for row in self._unit([sid for sid, _, _ in work], todo, sources))
         table = pa.Table.from_pylist(rows, schema=RAW_SCHEMA)
         share = (time.perf_counter() - t0) / max(1, len(rows))
         return table.append_column("decode_s", pa.array([share] * len(rows), pa.float64()))
@@ -218,14 +223,17 @@ class ViewWriter:
             clock.seconds["decode_s"] = float(pc.sum(batch.column("decode_s")).as_py() or 0.0)
         status: list[dict[str, Any]] = []
         good: list[tuple[StereoSample, list[str]]] = []
+        pictures = set(self.picture_ids)
         for row in batch.to_pylist():
             if row["error"]:
                 status.append(status_row(row["sample_id"], "failed", "decode", row["error"],
                                          worker=self.worker))
             else:
                 good.append((sample_from_raw(row), list(row["views_todo"])))
+                if row.get("picture"):
+                    pictures.add(row["sample_id"])
         if good:
-            status.extend(self._generate(good, clock))
+            status.extend(self._generate(good, clock, pictures))
         share = {k: v / max(1, len(status)) for k, v in clock.seconds.items()}
         actor = {"load_s": self.load_s, "ready_at": self.ready_at, "started_at": started,
                  "ended_at": time.time()}
@@ -261,8 +269,8 @@ class ViewWriter:
         started = time.perf_counter()  # when the sampler thread took the unit
         return (*self._sample(items), started)
 
-    def _generate(self, items: list[tuple[StereoSample, list[str]]], clock: _Clock
-                  ) -> list[dict[str, Any]]:
+    def _generate(self, items: list[tuple[StereoSample, list[str]]], clock: _Clock,
+                  pictures: set[str]) -> list[dict[str, Any]]:
         cfg = self.cfg
         queued = time.perf_counter()
         results, failed, started = self._sampler.submit(self._timed_sample, items).result()
@@ -297,7 +305,8 @@ class ViewWriter:
         for sample, names in done:
             try:  # optional files: a failure is reported, the views stay written
                 with clock("extras_s"):
-                    self._extras(sample, {n: results[sample.sample_id][n] for n in names})
+                    self._extras(sample, {n: results[sample.sample_id][n] for n in names},
+                                 sample.sample_id in pictures)
                 stage, message = "", ""
             except OSError as exc:
                 stage, message = "pictures", f"{type(exc).__name__}: {exc}"
@@ -305,13 +314,14 @@ class ViewWriter:
                                      self.worker))
         return status
 
-    def _extras(self, sample: StereoSample, generated: dict[str, np.ndarray]) -> None:
+    def _extras(self, sample: StereoSample, generated: dict[str, np.ndarray],
+                picture: bool) -> None:
         if self.cfg.png_tree:
             for n, img in generated.items():  # named after the id, proven inside OUTPUT/png/
                 storage.write_bytes(self._inside(storage.join(self.output, "png", n),
                                                  id_relpath(sample.sample_id, ".png")),
                                     encode_png(img))
-        if sample.sample_id in self.picture_ids:
+        if picture:
             self._pictures(sample, generated)
 
     def _pictures(self, sample: StereoSample, generated: dict[str, np.ndarray]) -> None:

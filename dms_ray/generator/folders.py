@@ -27,6 +27,9 @@ COMPONENTS: tuple[str, ...] = ("unet", "vae", "text_encoder", "tokenizer", "sche
 DMS_FILE = "dms.json"
 DMS_FORMAT = "dms-ray-generator"
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt")
+#: The bundled assets (``ASSETS / "tiny"``: the tiny generator). Here, not in ``model``: the job's
+#: driver finds the bundled model without importing torch and diffusers (5 s on 2 cores).
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
 
 class ModelLoadError(ValueError):

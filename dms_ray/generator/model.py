@@ -28,6 +28,7 @@ from torch import nn
 
 from dms_ray.generator import conventions as conv
 from dms_ray.generator.folders import (
+    ASSETS,
     COMPONENTS,
     DMS_FILE,
     DMS_FORMAT,
@@ -454,9 +455,6 @@ def load_sd(
     pt = prediction_type or (info.get("prediction_type") if is_dms else None)
     return DMSModel(unet_model, vae, text_encoder, tokenizer, sched, pt, keep,
                     conv.resolve(conventions, recorded))
-
-
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
 
 def load(name_or_path: str | Path = "tiny", prediction_type: str | None = None,
