@@ -70,9 +70,12 @@ def test_pipeline_records_bad_samples_and_resumes(ray_cluster, shards, tmp_path,
     assert "differ in size" in by_id["scene2"]
     assert any("part-00002.parquet: unreadable Parquet" in m for m in by_id.values())
     assert list((out / "pictures").glob("*_views.png"))
-    # re-run: nothing is generated twice
-    again = run_generate(_cfg(shards, out, small_model), progress=False)
+    # re-run: nothing is generated twice (the bad samples are tried again); after_plan starts
+    # the actors only once the plan is done
+    again = run_generate(_cfg(shards, out, small_model, start_actors="after_plan"), progress=False)
     assert (again.written, again.skipped, again.failed) == (0, 2, 3)
+    st = again.stages
+    assert st["actors_ready_s"] - st["model_load_s"] > st["plan_s"], st
     assert read_table(out / "views").num_rows == 6
     # asking for one more view generates only that view
     more = run_generate(_cfg(shards, out, small_model, views=["ll", "c", "rr", "t13"]), progress=False)
@@ -80,6 +83,42 @@ def test_pipeline_records_bad_samples_and_resumes(ray_cluster, shards, tmp_path,
     # other parameters in the same folder: refused without --overwrite
     with pytest.raises(ValueError, match="made with other parameters"):
         run_generate(_cfg(shards, out, small_model, steps=3), progress=False)
+
+
+def test_the_actors_start_and_load_the_model_while_the_driver_plans(
+        ray_cluster, tmp_path, small_model, monkeypatch):
+    import time
+
+    import dms_ray.distributed.generate as job
+
+    folder = tmp_path / "good"
+    folder.mkdir()
+    pq.write_table(pa.Table.from_pylist([{k: r[k] for k in STEREO_SCHEMA.names} for r in _rows(4)],
+                                        schema=STEREO_SCHEMA), folder / "part-00000.parquet")
+    real_scan = job.scan_views
+    alive: list[float] = []
+
+    def slow_scan(*a, **kw):  # a slow resume scan: it ends once an actor has loaded the model
+        if not alive:
+            from ray._private import state
+
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 90 and not alive:
+                if any("ViewWriter" in act["ActorClassName"] and act["State"] == "ALIVE"
+                       for act in state.actors().values()):
+                    alive.append(time.monotonic() - t0)
+                time.sleep(0.2)
+        return real_scan(*a, **kw)
+
+    monkeypatch.setattr(job, "scan_views", slow_scan)
+    s = run_generate(_cfg(folder, tmp_path / "out", small_model, pictures=2), progress=False)
+    assert (s.written, s.failed, s.views) == (4, 0, 12)
+    st = s.stages
+    # an actor was ready (its constructor, the model load, done) while the driver planned
+    assert alive, "no actor was ready within 90 s of planning"
+    assert st["plan_s"] > alive[0], st
+    assert st["plan_s"] < st["first_view_s"] < s.seconds
+    assert len(list((tmp_path / "out" / "pictures").glob("*_views.png"))) == 2
 
 
 def test_output_is_deterministic_and_independent_of_batching(ray_cluster, tmp_path, small_model):

@@ -188,7 +188,9 @@ def read_bytes(loc: Location) -> bytes:
     fs, path = resolve(loc)
     if _info(loc).type != pafs.FileType.File:
         raise FileNotFoundError(f"{loc}: no such object")
-    with fs.open_input_stream(path) as f:
+    # a random-access file knows its size and reads it at once: a stream's read() of unknown
+    # length took 5 s for 40 MB against moto's server, this 0.1 s
+    with fs.open_input_file(path) as f:
         return f.read()
 
 
@@ -310,6 +312,62 @@ CACHE_ENV = "DMS_CACHE_DIR"
 _FETCHED = ".dms-ray-fetched.json"  # the listing a complete copy was made from
 
 
+def _tree(loc: str) -> tuple[pafs.FileSystem, str, list[list]]:
+    """(the filesystem, the path within it, ``[relative name, size, mtime_ns]`` of every file)
+    under the URI ``loc``, sorted; ``FileNotFoundError`` when there is none. A key with a part
+    that is not a plain name is refused: an object's key never leads outside a local copy."""
+    fs, path = resolve(loc)
+    infos = [i for i in fs.get_file_info(pafs.FileSelector(path, recursive=True,
+                                                           allow_not_found=True))
+             if i.type == pafs.FileType.File]
+    if not infos:
+        raise FileNotFoundError(f"{loc}: no files under this URI")
+    listing = sorted([i.path[len(path):].lstrip("/"), int(i.size or 0), int(i.mtime_ns or 0)]
+                     for i in infos)
+    for rel, _, _ in listing:
+        if any(part in ("", ".", "..") or "\\" in part or "\0" in part
+               for part in rel.split("/")):
+            raise ValueError(f"{loc}: object {rel!r} has a path part that is not a plain name")
+    return fs, path, listing
+
+
+def _download(fs: pafs.FileSystem, path: str, names: list[str], dest: Path) -> None:
+    """The files ``path/NAME`` of ``fs`` (``names`` relative, ``/``-separated) into ``dest``."""
+    import shutil
+
+    for rel in names:
+        out = dest.joinpath(*rel.split("/"))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with fs.open_input_stream(f"{path}/{rel}") as src, out.open("wb") as f:
+            shutil.copyfileobj(src, f, 1 << 20)
+
+
+def get_folder(src: Location, dst: Path) -> Path:
+    """Every file under ``src`` copied into the local folder ``dst`` (made if needed; a local
+    ``src`` is copied too), for a reader that opens files by path and needs them only for a
+    while (e.g. exporting a checkpoint held on an object store). Unlike :func:`local_copy` the
+    copy is the caller's to remove; nothing is cached."""
+    import shutil
+
+    src, dst = location(src), Path(dst)
+    if isinstance(src, Path):
+        shutil.copytree(src, dst, dirs_exist_ok=True)
+        return dst
+    fs, path, listing = _tree(src)
+    _download(fs, path, [rel for rel, _, _ in listing], dst)
+    return dst
+
+
+def store_root(loc: Location) -> Location:
+    """Where ``loc``'s store starts: ``scheme://bucket`` (the URI's query kept) for a URI, the
+    filesystem's root for a local path. A job checks it exists before it writes under ``loc``:
+    on an object store nothing else tells a missing bucket from an empty prefix."""
+    if not is_uri(loc):
+        return Path(Path(location(loc)).absolute().anchor)
+    parts = urlsplit(str(loc))
+    return f"{parts.scheme}://{parts.netloc}" + (f"?{parts.query}" if parts.query else "")
+
+
 def local_copy(loc: Location, kind: str = "models") -> Path:
     """``loc`` as a local folder: a local path as it is; a URI's whole tree copied once into
     ``$DMS_CACHE_DIR/KIND/<name>-<digest of the URI>`` and reused while the store's listing
@@ -325,18 +383,7 @@ def local_copy(loc: Location, kind: str = "models") -> Path:
     loc = location(loc)
     if isinstance(loc, Path):
         return loc
-    fs, path = resolve(loc)
-    infos = [i for i in fs.get_file_info(pafs.FileSelector(path, recursive=True,
-                                                           allow_not_found=True))
-             if i.type == pafs.FileType.File]
-    if not infos:
-        raise FileNotFoundError(f"{loc}: no files under this URI")
-    listing = sorted([i.path[len(path):].lstrip("/"), int(i.size or 0), int(i.mtime_ns or 0)]
-                     for i in infos)
-    for rel, _, _ in listing:  # an object's key never leads outside the copy
-        if any(part in ("", ".", "..") or "\\" in part or "\0" in part
-               for part in rel.split("/")):
-            raise ValueError(f"{loc}: object {rel!r} has a path part that is not a plain name")
+    fs, path, listing = _tree(loc)
     root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "dms-ray") / kind
     target = root / f"{name(loc)}-{hashlib.sha256(str(loc).encode()).hexdigest()[:12]}"
     marker = target / _FETCHED
@@ -344,11 +391,7 @@ def local_copy(loc: Location, kind: str = "models") -> Path:
         return target
     staging = root / f".fetch-{uuid.uuid4().hex}"
     try:
-        for rel, _, _ in listing:
-            dst = staging.joinpath(*rel.split("/"))
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            with fs.open_input_stream(f"{path}/{rel}") as src, dst.open("wb") as out:
-                shutil.copyfileobj(src, out, 1 << 20)
+        _download(fs, path, [rel for rel, _, _ in listing], staging)
         (staging / _FETCHED).write_text(json.dumps(listing))
         if marker.is_file() and json.loads(marker.read_text()) == listing:
             return target  # another process finished the same copy meanwhile: keep that one

@@ -1,19 +1,24 @@
 """The generation job on Ray Data: multi-baseline views for a whole stereo dataset.
 
-The plan is built on the driver and executed by Ray:
+The plan is built on the driver while Ray runs it:
 
 1. list the input (``dms_ray.generate.inputs``): stereo shards (unreadable files become error rows)
    or a dataset layout (sample references only; files are read by tasks);
-2. resume (``dms_ray.generate.plan``): keep, per sample, only the views still missing from
-   ``OUTPUT/views`` for the same parameters;
-3. split the samples to do into work units of ``batch_size`` (one Ray block each, so every
-   actor gets work and a lost actor or node costs only its units) and check that the actors
-   and the decode tasks fit the cluster (:func:`plan_actors`: refuse, never hang);
+2. start the pipeline (``start_actors=early``, the default): the actor pool starts now, each
+   actor loading the model, while the driver goes on planning; its source is a feed of work
+   units that the driver fills (``dms_ray.distributed.feed``), so nothing waits for the last
+   unit to be planned;
+3. resume (``dms_ray.generate.plan``): keep, per sample, only the views still missing from
+   ``OUTPUT/views`` for the same parameters; split the samples to do into work units of
+   ``batch_size`` (one Ray block each, sized by pixels and largest first, so every actor gets
+   work and a lost actor or node costs only its units) and feed them; the actors and the
+   decode tasks are checked against the cluster (:func:`plan_actors`: refuse, never hang);
 4. decode in CPU tasks (``PrepareUnits``); a bad sample becomes an error row;
-5. generate and write in an actor pool (``ViewWriter``, ``num_gpus=1`` each only when the cluster
-   has GPUs, spread over the nodes): one content-named Parquet part per unit, straight from the
-   actor to ``OUTPUT`` (a shared filesystem on a multi-node cluster), so a unit Ray runs again
-   rewrites the same file and image bytes never pass through the driver;
+5. generate and write in the actor pool (``ViewWriter``, ``num_gpus=1`` each only when the
+   cluster has GPUs, spread over the nodes): one content-named Parquet part per unit, straight
+   from the actor to ``OUTPUT`` (a shared filesystem or an object store on a multi-node
+   cluster), so a unit Ray runs again rewrites the same file and image bytes never pass through
+   the driver;
 6. the driver streams the status rows (progress bar), then counts what is on disk (duplicates
    removed first), writes ``OUTPUT/errors`` and ``OUTPUT/summary.json`` — also when the
    pipeline itself failed — and logs params, counts and pictures to MLflow.
@@ -347,7 +352,9 @@ class _Pipeline:
         self.feed = UnitFeed.remote()
         self.fed = 0
         # each block is one fed unit: its own ids, views, sources and picture choice
-        ds = ray.data.read_datasource(FeedSource(self.feed), num_cpus=0)
+        # one block per unit: override_num_blocks=1 stops Ray Data splitting the one read
+        # task's output into 200 (read_op_min_num_blocks), which made empty blocks
+        ds = ray.data.read_datasource(FeedSource(self.feed), num_cpus=0, override_num_blocks=1)
         ds = ds.map_batches(PrepareUnits(loader), batch_size=None, num_cpus=cfg.decode_cpus)
         # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
         # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready

@@ -15,9 +15,10 @@ every worker of a Ray Train v2 ``TorchTrainer``.
    ``global_step`` continues (so does the MLflow run).
 
 An ``output`` on an object store (``s3://bucket/run``) is Ray Train's storage too
-(:func:`ray_storage`): ``RunConfig(storage_path="bucket/run/ray", storage_filesystem=…)`` with
-the filesystem of :func:`dms_ray.data.storage.resolve` (the same S3 settings as every other
-read and write). What this relies on in Ray 2.x: Train uploads a reported checkpoint folder
+(:func:`~dms_ray.distributed.train_storage.ray_storage`, shared with the generator job):
+``RunConfig(storage_path="bucket/run/ray", storage_filesystem=…)`` with the filesystem of
+:func:`dms_ray.data.storage.resolve` (the same S3 settings as every other read and write).
+What this relies on in Ray 2.x: Train uploads a reported checkpoint folder
 through that pyarrow filesystem (``pyarrow.fs.copy_files``: one object per file, under
 ``checkpoint_NNNNNNNN``, the name given here), keeps its own run state beside them, and on a
 re-run downloads the latest one (``Checkpoint.as_directory``); rank 0 then stages checkpoints
@@ -28,7 +29,6 @@ settings in its environment (the workers read the val split and write pictures t
 from __future__ import annotations
 
 import logging
-import posixpath
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -37,13 +37,13 @@ import numpy as np
 import torch
 
 from dms_ray.config import from_dict, to_dict
-from dms_ray.data import storage
 from dms_ray.data.storage import Location
 from dms_ray.depth.checkpoints import META_FILE, checkpoint_roots, checkpoint_step
 from dms_ray.depth.config import DepthConfig
 from dms_ray.depth.data import Example, Rows, endless_batches, fill_rows, val_examples, warn_small
 from dms_ray.depth.loop import finish, fit, read_result, start_job
 from dms_ray.distributed.cluster import ResourceError, worker_resources
+from dms_ray.distributed.train_storage import checkpoint_location, ray_storage
 from dms_ray.train import runs
 from dms_ray.train.checkpoints import checkpoint_folders, newest
 from dms_ray.train.staging import staging_root
@@ -135,23 +135,10 @@ def end_killed_run(cfg: DepthConfig) -> bool:
     return runs.end_killed_run(cfg.tracking, latest, META_FILE, cfg.tracking.tracking_uri)
 
 
-def ray_storage(output: Location) -> tuple[str, Any]:
-    """``(storage_path, storage_filesystem)`` of Ray Train's ``RunConfig`` for a run's output:
-    ``OUTPUT/ray`` absolute and no filesystem (Ray's local one) for a folder; for a URI the
-    path within the bucket and its pyarrow filesystem (:func:`dms_ray.data.storage.resolve`)."""
-    root = storage.join(storage.absolute(output), "ray")
-    if not storage.is_uri(root):
-        return str(root), None
-    fs, path = storage.resolve(root)
-    return path, fs
-
-
 def ray_checkpoint(cfg: DepthConfig, checkpoint: Any) -> Location | None:
     """Where a Ray Train checkpoint is, as this job names locations (a URI for an object
     store: ``Checkpoint.path`` is the path within its filesystem)."""
-    if checkpoint is None:
-        return None
-    return storage.join(checkpoint_roots(cfg)[1], posixpath.basename(checkpoint.path.rstrip("/")))
+    return checkpoint_location(checkpoint_roots(cfg)[1], checkpoint)
 
 
 def train_depth(cfg: DepthConfig, callbacks: list[Any] | None = None) -> dict[str, Any]:

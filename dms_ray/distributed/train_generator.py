@@ -10,6 +10,15 @@ on every worker of a Ray Train v2 ``TorchTrainer``.
   (Ray Train copies it; the staging folder is then removed). Re-running the same command
   (same ``name`` and ``--output``) resumes from the latest checkpoint, or a newer one the local
   backend wrote, and continues ``global_step``.
+- Object storage (``s3://…``, :mod:`dms_ray.data.storage`), as in stage 2
+  (:mod:`dms_ray.distributed.train_depth`): shard folders on a store are read by Ray Data
+  through the store's pyarrow filesystem (``read_parquet(filesystem=…)``); an ``output`` URI
+  is Ray Train's storage (``RunConfig(storage_path, storage_filesystem)``,
+  :func:`~dms_ray.distributed.train_storage.ray_storage`), rank 0 stages checkpoints in a
+  local folder (:func:`dms_ray.train.staging.staging_root`: a store has no rename) and Ray
+  uploads them one object per file; a re-run downloads the latest one to resume. Every node
+  needs the S3 settings in its environment (workers list the bucket for the local backend's
+  checkpoints).
 
 Ray is imported inside the functions, so :func:`run` with ``backend: local`` never loads it.
 """
@@ -22,18 +31,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.fs as pafs
 import torch
 
 from dms_ray.config import from_dict, to_dict
 from dms_ray.data.codec import decode_png
 from dms_ray.data.shards import StereoSample, decode_sample
+from dms_ray.data.storage import Location
 from dms_ray.distributed.cluster import ResourceError, worker_resources
+from dms_ray.distributed.train_storage import checkpoint_location, ray_storage
 from dms_ray.generator.batches import fill_indices
 from dms_ray.generator.checkpoints import checkpoint_roots, latest_of, local_store
 from dms_ray.generator.config import GeneratorJobConfig
-from dms_ray.generator.data import TrainDataError, shard_files
+from dms_ray.generator.data import TrainDataError, parquet_source, shard_files
 from dms_ray.generator.loop import Pair, end_killed_run, prepare, run_local, train_loop
-from dms_ray.train.staging import new_staging_folder
+from dms_ray.train.staging import new_staging_folder, staging_root
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +64,8 @@ class RayContext:
         self.rank = ctx.get_world_rank()
         self.world_size = ctx.get_world_size()
         self.device = ray.train.torch.get_device()
-        self.staging_root = checkpoint_roots(cfg)[1]  # OUTPUT/ray/NAME (the output's filesystem)
+        # OUTPUT/ray/NAME (the output's filesystem), or a local folder for a URI
+        self.staging_root = staging_root(checkpoint_roots(cfg)[1])
         self._told_small = False
 
     def prepare_model(self, unet: torch.nn.Module) -> torch.nn.Module:
@@ -60,7 +73,7 @@ class RayContext:
 
         return ray.train.torch.prepare_model(unet)
 
-    def latest_checkpoint(self) -> Path | None:
+    def latest_checkpoint(self) -> Location | None:
         import ray.train
 
         ckpt = ray.train.get_checkpoint()
@@ -68,10 +81,11 @@ class RayContext:
         local = latest_of(local_store(self.cfg).all())
         if ckpt is None:
             return local
-        # local storage: the checkpoint is a folder on this machine; otherwise download it
-        # (into a staging folder of the output: train_loop removes it after the restore)
+        # local storage: the checkpoint is a folder on this machine; otherwise (another node's
+        # disk, an object store) download it into a staging folder: train_loop removes it
+        # after the restore
         path = Path(ckpt.path)
-        if not path.is_dir():
+        if not (isinstance(ckpt.filesystem, pafs.LocalFileSystem) and path.is_dir()):
             path = Path(ckpt.to_directory(str(new_staging_folder(self.staging_root))))
         return latest_of([path] + ([local] if local else []))
 
@@ -148,16 +162,21 @@ def run_ray(cfg: GeneratorJobConfig) -> dict[str, Any]:
     # free on one node for the read tasks (1 CPU each, Ray Data's default)
     gpu, resources = worker_resources(cfg.scaling.use_gpu, cfg.scaling.workers,
                                       cfg.scaling.cpus_per_worker, cfg.scaling.data_cpus)
-    files = [str(f) for f in shard_files(cfg.data.shards)]
+    # local paths, or the paths within the shards' object store and its filesystem
+    files, fs = parquet_source(shard_files(cfg.data.shards))
     split_col = "split"
-    train_ds = (ray.data.read_parquet(files).select_columns(["left", "right", split_col])
+    train_ds = (ray.data.read_parquet(files, filesystem=fs)
+                .select_columns(["left", "right", split_col])
                 .filter(expr=col(split_col) == cfg.data.train_split))
-    val_ds = ray.data.read_parquet(files).filter(expr=col(split_col) == cfg.data.val_split)
+    val_ds = (ray.data.read_parquet(files, filesystem=fs)
+              .filter(expr=col(split_col) == cfg.data.val_split))
     scaling = ScalingConfig(num_workers=cfg.scaling.workers, use_gpu=gpu,
                             resources_per_worker=resources)
+    storage_path, storage_fs = ray_storage(cfg.output)
     run_config = RunConfig(
         name=cfg.name,
-        storage_path=str(Path(cfg.output) / "ray"),
+        storage_path=storage_path,  # absolute (Ray Train needs it), or a bucket path
+        storage_filesystem=storage_fs,
         checkpoint_config=CheckpointConfig(num_to_keep=cfg.checkpoint.keep),
         failure_config=FailureConfig(max_failures=cfg.scaling.max_failures),
     )
@@ -178,8 +197,19 @@ def run_ray(cfg: GeneratorJobConfig) -> dict[str, Any]:
         end_killed_run(cfg)
         raise
     out: dict[str, Any] = dict(result.metrics or {})
-    out["checkpoint"] = result.checkpoint.path if result.checkpoint else None
+    out["checkpoint"] = ray_checkpoint(cfg, result.checkpoint)
     return out
+
+
+def ray_checkpoint(cfg: GeneratorJobConfig, checkpoint: Any) -> str | None:
+    """Where a Ray Train checkpoint is, as this job names locations: its folder for a local
+    output (``Checkpoint.path``), a URI for an object store (``Checkpoint.path`` is then the
+    path within the bucket)."""
+    if checkpoint is None:
+        return None
+    if isinstance(checkpoint.filesystem, pafs.LocalFileSystem):
+        return checkpoint.path
+    return str(checkpoint_location(checkpoint_roots(cfg)[1], checkpoint))
 
 
 def run(cfg: GeneratorJobConfig) -> dict[str, Any]:
@@ -187,4 +217,5 @@ def run(cfg: GeneratorJobConfig) -> dict[str, Any]:
     return run_local(cfg) if cfg.backend == "local" else run_ray(cfg)
 
 
-__all__ = ["RayContext", "ResourceError", "ray_worker_loop", "run", "run_ray"]
+__all__ = ["RayContext", "ResourceError", "TrainDataError", "ray_checkpoint", "ray_worker_loop",
+           "run", "run_ray"]

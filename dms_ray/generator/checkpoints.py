@@ -12,6 +12,13 @@ The local backend keeps them in ``OUTPUT/local/NAME/checkpoint_NNNNNNNN``, Ray T
 DMS model or checkpoint folder (its ``unet/``: the weights it generates with, EMA included), a
 run's output folder (its newest checkpoint) or a weights file (a ``train_state.pt``: its raw
 UNet weights; or a UNet state dict ``.safetensors`` / ``.pt``).
+
+An output on an object store (``s3://…``, :mod:`dms_ray.data.storage`) keeps the checkpoints
+there as whole objects under their step's name (``trainer_state.json``, the marker, last): they
+are written in a local staging folder (:func:`dms_ray.train.staging.staging_root`), uploaded
+file by file (``dms_ray.train.context.LocalCheckpoints``, or Ray Train's own upload), and read
+back from the URI (resume, ``train.init_from``); :func:`export_model` fetches one into a
+temporary folder first (diffusers opens files by path).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +34,8 @@ from typing import Any
 import torch
 
 from dms_ray.config import to_dict
+from dms_ray.data import storage
+from dms_ray.data.storage import Location
 from dms_ray.generator.config import NEW_TINY, GeneratorJobConfig
 from dms_ray.generator.model import COMPONENTS, DMSModel, load_sd
 from dms_ray.generator.training import TrainState
@@ -77,20 +87,27 @@ def write_checkpoint(folder: Path, model: DMSModel, infer_unet: torch.nn.Module,
     return folder
 
 
-def restore_checkpoint(folder: Path, unet: torch.nn.Module, state: TrainState
+def restore_checkpoint(folder: Location, unet: torch.nn.Module, state: TrainState
                        ) -> dict[str, Any]:
     """Load raw UNet weights and optimiser/EMA/scaler state; returns ``trainer_state.json``.
+    ``folder`` is local or a URI (its files read straight from the store).
 
     The state is unpickled with ``weights_only=True`` (tensors, containers, numbers, strings):
     anything else is refused with :class:`UnsafeCheckpointError` naming the file."""
-    blob = load_state_file(Path(folder) / TRAIN_STATE)
+    blob = load_state_file(storage.join(folder, TRAIN_STATE))
     unet.load_state_dict(blob.pop("unet"))
     state.load_state_dict(blob)
-    return json.loads((folder / TRAINER_STATE).read_text())
+    return read_trainer_state(folder)
 
 
-def read_global_step(folder: str | Path) -> int:
-    return int(json.loads((Path(folder) / TRAINER_STATE).read_text())["global_step"])
+def read_trainer_state(folder: Location) -> dict[str, Any]:
+    """A checkpoint folder's ``trainer_state.json`` (local or a URI)."""
+    return json.loads(storage.read_bytes(storage.join(folder, TRAINER_STATE)))
+
+
+def read_global_step(folder: Location) -> int:
+    """The ``global_step`` a checkpoint folder (local or a URI) was written at."""
+    return int(read_trainer_state(folder)["global_step"])
 
 
 def local_store(cfg: GeneratorJobConfig) -> LocalCheckpoints:
@@ -100,9 +117,11 @@ def local_store(cfg: GeneratorJobConfig) -> LocalCheckpoints:
                             read_global_step)
 
 
-def checkpoint_roots(cfg: GeneratorJobConfig) -> tuple[Path, Path]:
-    """Where the local backend and Ray Train keep this run's checkpoints (and stage them)."""
-    return output_root(cfg.output) / "local" / cfg.name, ray_root(cfg.output, cfg.name)
+def checkpoint_roots(cfg: GeneratorJobConfig) -> tuple[Location, Location]:
+    """Where the local backend and Ray Train keep this run's checkpoints (local folders or
+    URIs, as ``output``; :func:`dms_ray.train.staging.staging_root` says where they are
+    staged)."""
+    return storage.join(output_root(cfg.output), "local", cfg.name), ray_root(cfg.output, cfg.name)
 
 
 def sweep_leftovers(cfg: GeneratorJobConfig) -> list[Path]:
@@ -110,30 +129,41 @@ def sweep_leftovers(cfg: GeneratorJobConfig) -> list[Path]:
     return sweep_staging(*checkpoint_roots(cfg))
 
 
-def ray_checkpoints(cfg: GeneratorJobConfig) -> list[Path]:
+def ray_checkpoints(cfg: GeneratorJobConfig) -> list[Location]:
     """Checkpoint folders Ray Train stored for this run (``OUTPUT/ray/NAME/checkpoint_*``)."""
     return checkpoint_folders(checkpoint_roots(cfg)[1], TRAINER_STATE)
 
 
-def latest_of(folders: list[Path]) -> Path | None:
+def latest_of(folders: list[Location]) -> Location | None:
     """The checkpoint with the highest ``global_step`` (None if there is none)."""
     return newest(folders, read_global_step)
 
 
-def export_model(checkpoint: str | Path, dest: str | Path, fp16: bool = True,
+def export_model(checkpoint: Location, dest: str | Path, fp16: bool = True,
                  card: str | None = None, info: dict[str, Any] | None = None) -> Path:
     """Copy a checkpoint's inference model (EMA UNet + components) to ``dest`` (no train state).
 
-    ``info`` adds provenance to ``dms.json`` (e.g. the recommended sampler settings)."""
-    model = load_sd(checkpoint)
-    dest = Path(dest)
+    ``info`` adds provenance to ``dms.json`` (e.g. the recommended sampler settings). A
+    checkpoint on an object store is fetched into a temporary folder first (removed after)."""
+    if not storage.is_uri(checkpoint):
+        return _export(load_sd(checkpoint), Path(dest), fp16, card,
+                       {"exported_from": str(Path(checkpoint).resolve()), **(info or {})})
+    with tempfile.TemporaryDirectory(prefix="dms-export-") as tmp:
+        folder = storage.get_folder(checkpoint, Path(tmp) / storage.name(checkpoint))
+        return _export(load_sd(folder), Path(dest), fp16, card,
+                       {"exported_from": str(storage.location(checkpoint)), **(info or {})})
+
+
+def _export(model: DMSModel, dest: Path, fp16: bool, card: str | None,
+            info: dict[str, Any]) -> Path:
+    """``model`` written to ``dest`` as an inference model (the card of a previous export
+    kept unless ``card`` is given; files readable by everyone)."""
     old_card = dest / "MODEL_CARD.md"
     if card is None and old_card.is_file():
         card = old_card.read_text()  # keep the card of a previous export
     if dest.exists():
         shutil.rmtree(dest)
-    model.save(dest, fp16=fp16,
-               info={"exported_from": str(Path(checkpoint).resolve()), **(info or {})})
+    model.save(dest, fp16=fp16, info=info)
     if card:
         (dest / "MODEL_CARD.md").write_text(card)
     for f in dest.rglob("*"):
@@ -147,39 +177,45 @@ def export_model(checkpoint: str | Path, dest: str | Path, fp16: bool = True,
 # --------------------------------------------------------------------------------------------
 
 
-def init_source(path: str | Path) -> tuple[Path, int | None]:
-    """The weights file ``train.init_from`` names and the step it was written at (if known)."""
-    p = Path(path).expanduser().resolve()
-    if p.is_file():
-        step = read_global_step(p.parent) if (p.parent / TRAINER_STATE).is_file() else None
+def init_source(path: Location) -> tuple[Location, int | None]:
+    """The weights file ``train.init_from`` names and the step it was written at (if known).
+    ``path`` may be an object-store URI: it is listed and read there."""
+    p = storage.absolute(path)
+    if storage.is_file(p):
+        beside = storage.parent(p)
+        step = (read_global_step(beside) if storage.is_file(storage.join(beside, TRAINER_STATE))
+                else None)
         return p, step
-    if not p.is_dir():
+    if not storage.is_dir(p):
         raise InitFromError(f"train.init_from {str(path)!r}: no such file or folder")
-    if not (p / UNET_WEIGHTS).is_file():
+    if not storage.is_file(storage.join(p, UNET_WEIGHTS)):
         found = newest_checkpoint(p, RUN_PATTERNS, TRAINER_STATE,
-                                  lambda c: json_step(c / TRAINER_STATE))
+                                  lambda c: json_step(storage.join(c, TRAINER_STATE)))
         if found is None:
             hint = (" (a Stable Diffusion folder: give it as model.pretrained)"
-                    if (p / "unet").is_dir() else "")
+                    if storage.is_dir(storage.join(p, "unet")) else "")
             raise InitFromError(
                 f"train.init_from {str(path)!r}: neither a DMS model / checkpoint folder "
                 f"({UNET_WEIGHTS}) nor a run's output folder ({', '.join(RUN_PATTERNS)}){hint}")
         p = found
-    if not (p / "dms.json").is_file():
+    if not storage.is_file(storage.join(p, "dms.json")):
         raise InitFromError(f"train.init_from {str(p)!r}: no dms.json, not a DMS model folder "
                             f"(a Stable Diffusion folder: give it as model.pretrained)")
-    info = json.loads((p / "dms.json").read_text())
-    step = read_global_step(p) if (p / TRAINER_STATE).is_file() else info.get("global_step")
-    return p / UNET_WEIGHTS, step
+    info = json.loads(storage.read_bytes(storage.join(p, "dms.json")))
+    step = (read_global_step(p) if storage.is_file(storage.join(p, TRAINER_STATE))
+            else info.get("global_step"))
+    return storage.join(p, UNET_WEIGHTS), step
 
 
-def check_init_arch(file: Path, pretrained: str) -> None:
-    """Compare the UNet config beside ``file`` (a model folder's ``unet/config.json``) with
-    ``model.pretrained``'s (cheap: no weights are read). Unknown on either side: no check."""
-    mine, theirs = file.parent / "config.json", Path(pretrained).expanduser() / "unet/config.json"
-    if file.parent.name != "unet" or not mine.is_file() or not theirs.is_file():
+def check_init_arch(file: Location, pretrained: str) -> None:
+    """Compare the UNet config beside ``file`` (a model folder's ``unet/config.json``, local or
+    a URI) with ``model.pretrained``'s (cheap: no weights are read). Unknown on either side: no
+    check."""
+    folder = storage.parent(file)
+    mine, theirs = storage.join(folder, "config.json"), Path(pretrained).expanduser() / "unet/config.json"
+    if storage.name(folder) != "unet" or not storage.is_file(mine) or not theirs.is_file():
         return
-    a, b = json.loads(mine.read_text()), json.loads(theirs.read_text())
+    a, b = json.loads(storage.read_bytes(mine)), json.loads(theirs.read_text())
     for key in ARCH_KEYS:
         if key in a and key in b and a[key] != b[key]:
             raise InitFromError(f"train.init_from {str(file)!r} does not fit model.pretrained="

@@ -11,6 +11,14 @@ a validation at step 0 of what it loaded). Checkpoint layout:
 :mod:`dms_ray.generator.checkpoints`; checkpoints are written in a staging folder inside the
 output (``ctx.staging_root``, never the system temp dir) and renamed into place or reported to
 Ray, and removed if that fails (:mod:`dms_ray.train.staging`).
+
+``data.shards``, ``output`` and ``train.init_from`` may be object-store URIs (``s3://…``):
+they go through :mod:`dms_ray.data.storage` (local paths are made absolute, URIs kept as
+given). The shards are listed and read there; an ``output`` URI receives the checkpoints as
+whole objects, staged in a local folder first (an object store has no rename), and a re-run
+resumes from the newest one in the bucket. MLflow's default store is then not a SQLite file
+under the output but the one stage 2 uses (``MLFLOW_TRACKING_URI``, else the local runs
+folder; :func:`tracking_uri`).
 """
 
 from __future__ import annotations
@@ -29,8 +37,10 @@ import torch
 
 from dms_ray import tracking
 from dms_ray.config import to_dict
+from dms_ray.data import storage
 from dms_ray.data.codec import decode_png
 from dms_ray.data.shards import StereoSample, decode_sample, iter_rows
+from dms_ray.data.storage import Location
 from dms_ray.generator.batches import augment_batch, fill_indices
 from dms_ray.generator.build import build_model, check_init_from, check_model_source, step_settings
 from dms_ray.generator.checkpoints import (
@@ -44,7 +54,7 @@ from dms_ray.generator.checkpoints import (
     write_checkpoint,
 )
 from dms_ray.generator.config import GeneratorJobConfig
-from dms_ray.generator.data import TrainDataError, shard_files
+from dms_ray.generator.data import TrainDataError, check_output, shard_files
 from dms_ray.generator.evaluation import comparison_picture, evaluate_views
 from dms_ray.generator.model import DMSModel
 from dms_ray.generator.sampler import DMSGenerator
@@ -63,8 +73,8 @@ class GeneratorContext(TrainContext, Protocol):
     """Where :func:`train_loop` runs (:class:`~dms_ray.train.context.TrainContext`), plus its
     data and the checkpoint to resume from."""
 
-    def latest_checkpoint(self) -> Path | None:
-        """The checkpoint folder to resume from (None: start fresh)."""
+    def latest_checkpoint(self) -> Location | None:
+        """The checkpoint folder (or URI) to resume from (None: start fresh)."""
         ...
 
     def train_pairs(self, rng: np.random.Generator) -> Iterator[list[Pair]]:
@@ -90,7 +100,7 @@ class LocalContext(BaseLocalContext):
         super().__init__(local_store(cfg), torch.device("cuda" if torch.cuda.is_available()
                                                         and cfg.scaling.use_gpu != "no" else "cpu"))
 
-    def latest_checkpoint(self) -> Path | None:
+    def latest_checkpoint(self) -> Location | None:
         """The newest local checkpoint, or a newer one the Ray backend wrote for this run."""
         return latest_of(self.store.all() + ray_checkpoints(self.cfg))
 
@@ -142,9 +152,15 @@ class LocalContext(BaseLocalContext):
 
 
 def tracking_uri(cfg: GeneratorJobConfig) -> str:
-    """The run's MLflow store: ``tracking.tracking_uri``, else SQLite under the output."""
-    return cfg.tracking.tracking_uri or tracking.default_tracking_uri(
-        Path(cfg.output).expanduser().resolve())
+    """The run's MLflow store: ``tracking.tracking_uri``, else SQLite under a local output. An
+    output on an object store cannot hold a SQLite file: its default is stage 2's
+    (``MLFLOW_TRACKING_URI``, else the local runs folder), fixed by :func:`prepare` on the
+    driver so every worker uses the same one."""
+    if cfg.tracking.tracking_uri:
+        return cfg.tracking.tracking_uri
+    if storage.is_uri(cfg.output):
+        return tracking.resolve_uri(None)
+    return tracking.default_tracking_uri(Path(cfg.output).expanduser().resolve())
 
 
 def end_killed_run(cfg: GeneratorJobConfig) -> bool:
@@ -195,7 +211,7 @@ def _micro_batches(cfg: GeneratorJobConfig, pairs: Iterator[list[Pair]],
 
 
 def _init_weights(cfg: GeneratorJobConfig, ctx: GeneratorContext, model: DMSModel,
-                  latest: Path | None) -> dict[str, Any]:
+                  latest: Location | None) -> dict[str, Any]:
     """``train.init_from`` on a fresh start (before the EMA copies the weights): the loaded
     source's params; a run with a checkpoint resumes and ignores it (``{}``)."""
     if latest is None and cfg.train.init_from:
@@ -227,7 +243,7 @@ def train_loop(cfg: GeneratorJobConfig, ctx: GeneratorContext) -> dict[str, Any]
     if latest is not None:
         trainer_state = restore_checkpoint(latest, model.unet, state)
         log.info("resumed from %s at global_step %d", latest, state.global_step)
-        if is_staging(latest):  # a copy downloaded for the restore
+        if not storage.is_uri(latest) and is_staging(latest):  # downloaded for the restore
             shutil.rmtree(latest, ignore_errors=True)
     trainer_state.update(init_info)  # the source, in every checkpoint's trainer_state.json
     start_step = state.global_step
@@ -302,7 +318,8 @@ def _report(cfg: GeneratorJobConfig, ctx: GeneratorContext, model: DMSModel,
         if run is not None and picture is not None:
             tracking.log_image(picture, f"val/step_{step:08d}.png")
     if do_ckpt and ctx.rank == 0:
-        # written inside the output, removed if the write or the hand-over fails
+        # written in the context's staging root (inside a local output), removed if the
+        # write or the hand-over fails
         with staging_folder(ctx.staging_root) as ckpt_dir:
             write_checkpoint(ckpt_dir, model, eval_unet, state, cfg, trainer_state)
             ctx.report(metrics, ckpt_dir)
@@ -317,23 +334,32 @@ def _report(cfg: GeneratorJobConfig, ctx: GeneratorContext, model: DMSModel,
 
 
 def prepare(cfg: GeneratorJobConfig) -> GeneratorJobConfig:
-    """Checks before any training: data shards, model folder, output; absolute paths."""
+    """Checks before any training: data shards, model folder, output; absolute paths (URIs as
+    given); for an output URI the MLflow store the workers use (:func:`tracking_uri`)."""
     if not cfg.output:
         raise TrainDataError("no output folder: pass --output DIR")
     files = shard_files(cfg.data.shards)
     check_model_source(cfg.model.pretrained)
-    shards = tuple(str(Path(s).expanduser().resolve()) for s in cfg.data.shards)
-    out = str(Path(cfg.output).expanduser().resolve())
+    shards = tuple(_absolute(s) for s in cfg.data.shards)
+    out = _absolute(cfg.output)
+    check_output(out)
     cfg = replace(cfg, output=out)
+    if storage.is_uri(out) and cfg.tracking.enabled and not cfg.tracking.tracking_uri:
+        cfg = replace(cfg, tracking=replace(cfg.tracking, tracking_uri=tracking_uri(cfg)))
     sweep_leftovers(cfg)  # what a killed run left half-written
     if cfg.train.init_from:  # checked unless the run resumes (then it is ignored)
-        init = str(Path(cfg.train.init_from).expanduser().resolve())
+        init = _absolute(cfg.train.init_from)
         cfg = replace(cfg, train=replace(cfg.train, init_from=init))
         if LocalContext(cfg).latest_checkpoint() is None:
             check_init_from(cfg)
     log.info("%d shard files in %d folder(s); global batch %d", len(files), len(shards),
              cfg.global_batch)
     return replace(cfg, data=replace(cfg.data, shards=shards))
+
+
+def _absolute(loc: str) -> str:
+    """A config's location for processes elsewhere: a local path absolute, a URI as given."""
+    return str(storage.absolute(loc))
 
 
 def run_local(cfg: GeneratorJobConfig) -> dict[str, Any]:
