@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from local_cluster import LocalCluster, wait_for
-from s3_server import BUCKET, all_keys
+from s3_server import BUCKET, all_keys, upload
 
 from dms_ray.data import storage
 from dms_ray.data.shards import read_table
@@ -84,9 +84,17 @@ def shards(s3_env, tmp_path_factory) -> str:
 
 
 @pytest.fixture(scope="module")
-def cluster(s3_env):
+def model_uri(s3_env) -> str:
+    from dms_ray.generator.folders import ASSETS
+
+    return upload(ASSETS / "tiny", f"s3://{BUCKET}/models/tiny-copy")
+
+
+@pytest.fixture(scope="module")
+def cluster(s3_env, tmp_path_factory):
     c = LocalCluster([2])
     c.env.update(s3_env)  # the driver, the actors and the tasks reach the server
+    c.env[storage.CACHE_ENV] = str(tmp_path_factory.mktemp("model-cache"))  # --model s3:// copies
     c.start()
     yield c
     c.stop()
@@ -111,18 +119,20 @@ def assert_exactly_once(out: str) -> dict:
 
 
 @pytest.mark.ray
-def test_generate_from_s3_to_s3_then_rerun_skips_everything(cluster, shards):
+def test_generate_from_s3_to_s3_then_rerun_skips_everything(cluster, shards, model_uri):
     out = f"s3://{BUCKET}/views-a"
-    job = cluster.run_job(_args(shards, out))
+    job = cluster.run_job(_args(shards, out, "--model", model_uri))  # the model from the bucket too
     log, _ = job.communicate(timeout=600)
     assert job.returncode == 0, log
     summary = assert_exactly_once(out)
     assert summary["written"] == N and summary["views"] == N * len(VIEWS)
+    manifest = json.loads(storage.read_bytes(storage.join(out, "manifest.json")))
+    assert manifest["generator"].startswith("tiny-copy-") and manifest["model"] == model_uri
     for name in ("manifest.json", "config.yaml", "errors/errors.csv"):
         assert storage.is_file(storage.join(out, name)), name
     assert storage.list_files(storage.join(out, "pictures"), ".png")  # written as objects
     assert not storage.exists(storage.join(out, lease_mod.LEASE_FILE))  # released
-    again = cluster.run_job(_args(shards, out))
+    again = cluster.run_job(_args(shards, out, "--model", model_uri))
     log, _ = again.communicate(timeout=600)
     assert again.returncode == 0, log
     summary = assert_exactly_once(out)

@@ -147,7 +147,8 @@ def test_ray_train_keeps_its_checkpoint_in_the_bucket_and_exports_from_it(
         job = cluster.run_job([
             "jobs/train_generator.py", "--config", "conf/generator/tiny.yaml", "--data",
             shards["s3"], "--output", out, "--backend", "ray", "--max-steps", "3",
-            "--export", str(export), "scaling.workers=1", *FAST, "checkpoint.keep=2"])
+            "--export", str(export), "scaling.workers=1", *FAST, "checkpoint.keep=2",
+            "val.every_steps=0"])  # no val split to read: seconds of Ray Data on 2 cores
         log, _ = job.communicate(timeout=300)
     finally:
         cluster.stop()

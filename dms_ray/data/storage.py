@@ -28,6 +28,7 @@ import fnmatch
 import io
 import os
 import threading
+from collections.abc import Collection
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -342,19 +343,23 @@ def _download(fs: pafs.FileSystem, path: str, names: list[str], dest: Path) -> N
             shutil.copyfileobj(src, f, 1 << 20)
 
 
-def get_folder(src: Location, dst: Path) -> Path:
+def get_folder(src: Location, dst: Path, skip: Collection[str] = ()) -> Path:
     """Every file under ``src`` copied into the local folder ``dst`` (made if needed; a local
-    ``src`` is copied too), for a reader that opens files by path and needs them only for a
-    while (e.g. exporting a checkpoint held on an object store). Unlike :func:`local_copy` the
-    copy is the caller's to remove; nothing is cached."""
+    ``src`` is copied too) but those whose relative name (``/``-separated) is in ``skip``, for
+    a reader that opens files by path and needs them only for a while (e.g. exporting a
+    checkpoint held on an object store, without its training state). Unlike
+    :func:`local_copy` the copy is the caller's to remove; nothing is cached."""
     import shutil
 
     src, dst = location(src), Path(dst)
     if isinstance(src, Path):
-        shutil.copytree(src, dst, dirs_exist_ok=True)
+        for f in sorted(p for p in src.rglob("*") if p.is_file()):
+            if f.relative_to(src).as_posix() not in skip:
+                (dst / f.relative_to(src)).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(f, dst / f.relative_to(src))
         return dst
     fs, path, listing = _tree(src)
-    _download(fs, path, [rel for rel, _, _ in listing], dst)
+    _download(fs, path, [rel for rel, _, _ in listing if rel not in skip], dst)
     return dst
 
 

@@ -352,9 +352,13 @@ class _Pipeline:
         self.feed = UnitFeed.remote()
         self.fed = 0
         # each block is one fed unit: its own ids, views, sources and picture choice
-        # one block per unit: override_num_blocks=1 stops Ray Data splitting the one read
-        # task's output into 200 (read_op_min_num_blocks), which made empty blocks
+        # One block per unit, passed on as soon as it is fed: Ray Data gathers a task's output
+        # into blocks of its target size (128 MiB: the whole feed, held to the end) and splits
+        # a read into read_op_min_num_blocks (200). A 1-byte target makes every row its own
+        # block (a decode task returns a unit as one row, so no unit is ever split), and
+        # override_num_blocks=1 keeps the one read whole.
         ds = ray.data.read_datasource(FeedSource(self.feed), num_cpus=0, override_num_blocks=1)
+        ds.context.target_max_block_size = 1
         ds = ds.map_batches(PrepareUnits(loader), batch_size=None, num_cpus=cfg.decode_cpus)
         # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also
         # the tasks queued at an actor: Ray Data's default queues more, so the first actor ready

@@ -3,7 +3,8 @@
 - :func:`raw_row` / :func:`sample_from_raw`: a decoded stereo sample as raw uint8 bytes, the form
   in which the generation job moves samples between its decode tasks and its actors (decoding
   PNG once, in a CPU task, not on the GPU actor); :func:`error_row` stands for a sample that
-  could not be decoded.
+  could not be decoded; :func:`pack_unit` / :func:`unpack_unit`: a work unit's rows as one
+  value.
 
 Stereo shard rows are decoded by :func:`dms_ray.data.shards.decode_sample` (the one decoder);
 a generated-view row is built by :func:`dms_ray.data.shards.view_row`.
@@ -24,6 +25,22 @@ RAW_SCHEMA = pa.schema([
     ("height", pa.int32()), ("width", pa.int32()), ("left", pa.binary()), ("right", pa.binary()),
     ("disp_left", pa.binary()), ("picture", pa.bool_()),  # picture: make its contact sheets
 ])
+
+
+def pack_unit(rows: list[dict[str, Any]]) -> bytes:
+    """A unit's raw rows as one value (an Arrow IPC stream of ``RAW_SCHEMA``): the decode task
+    returns one row per unit, so Ray Data, which cuts blocks into pieces of its target size,
+    can never split a unit between two actor calls."""
+    table = pa.Table.from_pylist(rows, schema=RAW_SCHEMA)
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, RAW_SCHEMA) as writer:
+        writer.write_table(table)
+    return sink.getvalue().to_pybytes()
+
+
+def unpack_unit(blob: bytes) -> list[dict[str, Any]]:
+    """Inverse of :func:`pack_unit`."""
+    return pa.ipc.open_stream(pa.py_buffer(blob)).read_all().to_pylist()
 
 
 def raw_row(sample: StereoSample, views_todo: Sequence[str]) -> dict[str, Any]:

@@ -4,8 +4,8 @@ Ray Data runs them (``dms_ray.distributed.generate``); a test or a GPU box can c
 directly:
 
 1. :class:`PrepareUnits` (CPU tasks): a work unit (a few sample ids) -> raw rows read from the
-   stereo shards or the dataset folder (:mod:`dms_ray.generate.rows`); a bad sample becomes an
-   error row;
+   stereo shards or the dataset folder (:mod:`dms_ray.generate.rows`), packed as one row per
+   unit; a bad sample becomes an error row;
 2. :class:`ViewWriter` (one per actor): loads the generator once, runs the DMS sampler on each
    unit, writes one Parquet part per unit (plus an optional PNG tree and contact sheets) and
    returns one status row per sample. A write that fails (disk full, …) becomes error rows for
@@ -39,13 +39,16 @@ from dms_ray.data.sample_ids import id_relpath, inside
 from dms_ray.data.shards import StereoSample, decode_sample, view_row
 from dms_ray.generate.outputs import TIMING_FIELDS, write_part
 from dms_ray.generate.plan import GenerateConfig, generator_id, view_keys
-from dms_ray.generate.rows import RAW_SCHEMA, error_row, raw_row, sample_from_raw
+from dms_ray.generate.rows import error_row, pack_unit, raw_row, sample_from_raw, unpack_unit
 
 SHARD_COLUMNS = ["sample_id", "left", "right", "height", "width", "disp_left"]
 
 #: Per actor: seconds its constructor took (imports, model load) and the wall-clock time
 #: (``time.time()``) it was ready; per unit: when the actor call began and ended.
 ACTOR_FIELDS = ("load_s", "ready_at", "started_at", "ended_at")
+
+#: What a decode task hands the actors: one row per work unit (its samples in one value).
+UNIT_SCHEMA = pa.schema([("unit", pa.int64()), ("samples", pa.binary()), ("decode_s", pa.float64())])
 
 STATUS_SCHEMA = pa.schema([
     ("sample_id", pa.string()), ("status", pa.string()), ("stage", pa.string()),
@@ -102,8 +105,9 @@ def unit_rows(units: list[list[str]], todo: Mapping[str, list[str]],
 
 
 class PrepareUnits:
-    """Batch fn: rows of :func:`unit_rows` (columns ``unit``, ``work``) -> raw rows of their
-    samples, in order.
+    """Batch fn: rows of :func:`unit_rows` (columns ``unit``, ``work``, ``pictures``) -> one row
+    per unit (``unit``, ``samples``: its samples' raw rows, in order, :func:`pack_unit`,
+    ``decode_s``: the seconds it took).
 
     Each sample's source is its shard file (``loader is None``) or a dataset-layout reference
     that ``loader`` turns into a sample. A bad sample or an unreadable file becomes an error
@@ -113,18 +117,18 @@ class PrepareUnits:
         self.loader = loader
 
     def __call__(self, batch: dict[str, Any]) -> pa.Table:
-        t0 = time.perf_counter()
-        rows = []
+        out = []
         for k, blob in enumerate(batch["work"]):
+            t0 = time.perf_counter()
             work = pickle.loads(blob)
             todo = {sid: views for sid, views, _ in work}
             sources = {sid: source for sid, _, source in work}
             wanted = set(batch["pictures"][k]) if "pictures" in batch else set()
-            rows.extend({**row, "picture": row["sample_id"] in wanted}
-                        for row in self._unit([sid for sid, _, _ in work], todo, sources))
-        table = pa.Table.from_pylist(rows, schema=RAW_SCHEMA)
-        share = (time.perf_counter() - t0) / max(1, len(rows))
-        return table.append_column("decode_s", pa.array([share] * len(rows), pa.float64()))
+            rows = [{**row, "picture": row["sample_id"] in wanted}
+                    for row in self._unit([sid for sid, _, _ in work], todo, sources)]
+            out.append({"unit": int(batch["unit"][k]), "samples": pack_unit(rows),
+                        "decode_s": time.perf_counter() - t0})
+        return pa.Table.from_pylist(out, schema=UNIT_SCHEMA)
 
     def _unit(self, ids: list[str], todo: dict[str, list[str]], sources: dict[str, Any]
               ) -> list[dict[str, Any]]:
@@ -219,12 +223,11 @@ class ViewWriter:
     def __call__(self, batch: pa.Table) -> pa.Table:
         started = time.time()
         clock = _Clock()
-        if "decode_s" in batch.column_names:
-            clock.seconds["decode_s"] = float(pc.sum(batch.column("decode_s")).as_py() or 0.0)
+        clock.seconds["decode_s"] = float(pc.sum(batch.column("decode_s")).as_py() or 0.0)
         status: list[dict[str, Any]] = []
         good: list[tuple[StereoSample, list[str]]] = []
         pictures = set(self.picture_ids)
-        for row in batch.to_pylist():
+        for row in (r for blob in batch.column("samples").to_pylist() for r in unpack_unit(blob)):
             if row["error"]:
                 status.append(status_row(row["sample_id"], "failed", "decode", row["error"],
                                          worker=self.worker))

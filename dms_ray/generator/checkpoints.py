@@ -149,7 +149,8 @@ def export_model(checkpoint: Location, dest: str | Path, fp16: bool = True,
         return _export(load_sd(checkpoint), Path(dest), fp16, card,
                        {"exported_from": str(Path(checkpoint).resolve()), **(info or {})})
     with tempfile.TemporaryDirectory(prefix="dms-export-") as tmp:
-        folder = storage.get_folder(checkpoint, Path(tmp) / storage.name(checkpoint))
+        folder = storage.get_folder(checkpoint, Path(tmp) / storage.name(checkpoint),
+                                    skip=(TRAIN_STATE,))  # most of its bytes, not needed here
         return _export(load_sd(folder), Path(dest), fp16, card,
                        {"exported_from": str(storage.location(checkpoint)), **(info or {})})
 
