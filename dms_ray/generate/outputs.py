@@ -367,8 +367,11 @@ class Summary:
             lines.append(f"actors:   {len(self.workers)} ({shares} samples)")
         if self.stages.get("sample_s"):
             st = self.stages
+            first = (f"; first view after {st['first_view_s']:.1f} s" if "first_view_s" in st
+                     else "")
             lines.append(f"time:     {st.get('plan_s', 0):.1f} s planning, {st['actor_start_s']:.1f} s "
-                         f"actor start; per actor {st['sample_s'] / max(1, st['actors']):.1f} s "
+                         f"actor start{first}; per actor "
+                         f"{st['sample_s'] / max(1, st['actors']):.1f} s "
                          f"sampling, {st['sampler_idle_s']:.1f} s not; {st['decode_s']:.1f} s "
                          f"decoding, {st['encode_s'] + st['write_s']:.1f} s encoding + writing")
         if self.duplicates_removed:
