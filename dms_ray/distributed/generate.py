@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import ray
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from dms_ray.config import dump_yaml
 from dms_ray.data import storage
@@ -349,7 +350,10 @@ class _Pipeline:
             log.info("the actors are starting; Ray logs an 'E ... core_worker.cc' line saying "
                      "their constructor arguments are in the object store: a notice, not an "
                      "error (the job holds those arguments until it ends)")
-        self.feed = UnitFeed.remote()
+        # the feed lives on the driver's node (which the job cannot outlive anyway), so a lost
+        # worker node never takes the plan with it
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        self.feed = UnitFeed.options(scheduling_strategy=here).remote()
         self.fed = 0
         # each block is one fed unit: its own ids, views, sources and picture choice
         # One block per unit, passed on as soon as it is fed: Ray Data gathers a task's output
