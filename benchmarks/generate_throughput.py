@@ -65,11 +65,14 @@ def breakdown(s: Summary) -> list[tuple[str, float, str]]:
     """(phase, seconds, how it relates to the job's wall time) from the job's summary."""
     st = s.stages
     n = max(1.0, st.get("actors", 1.0))
-    known = st.get("plan_s", 0.0) + st.get("pipeline_s", 0.0) + st.get("account_s", 0.0)
+    # the pipeline starts once the input is listed and runs beside the rest of the planning
+    known = max(st.get("plan_s", 0.0), st.get("pipeline_s", 0.0)) + st.get("account_s", 0.0)
     return [
         ("job, end to end (its summary)", s.seconds, "wall"),
-        ("planning (list input, resume, Ray Data plan)", st.get("plan_s", 0.0), "wall"),
-        ("pipeline (first unit submitted to last status row)", st.get("pipeline_s", 0.0), "wall"),
+        ("planning (list input, resume, units fed; the actors start meanwhile)",
+         st.get("plan_s", 0.0), "wall"),
+        ("first view written (from the job's start)", st.get("first_view_s", 0.0), "wall"),
+        ("pipeline (actors started to last status row)", st.get("pipeline_s", 0.0), "wall"),
         ("  actor start until ready (Ray, process, imports, model load)", st.get("actor_start_s", 0.0),
          "wall, per actor"),
         ("    of which the constructor (imports + model load)", st.get("model_load_s", 0.0),
