@@ -3,7 +3,8 @@
 local backend and on Ray Train; re-running resumes from the bucket and continues
 ``global_step``; ``--export`` fetches the checkpoint from it. Against moto's S3 server on
 loopback (``tests/s3_server.py``). The tiny generator, 32x64 crops, a batch of 2, a step or two
-each: the file stays under a minute on 2 cores."""
+each (a checkpoint is 114 MB, ~3 s to upload to moto); the Ray Train job is most of the file's
+minute on 2 cores (cluster, workers and Ray Data starting)."""
 
 from __future__ import annotations
 

@@ -14,10 +14,11 @@ run's output folder (its newest checkpoint) or a weights file (a ``train_state.p
 UNet weights; or a UNet state dict ``.safetensors`` / ``.pt``).
 
 An output on an object store (``s3://…``, :mod:`dms_ray.data.storage`) keeps the checkpoints
-there as whole objects under their step's name (``trainer_state.json``, the marker, last): they
-are written in a local staging folder (:func:`dms_ray.train.staging.staging_root`), uploaded
-file by file (``dms_ray.train.context.LocalCheckpoints``, or Ray Train's own upload), and read
-back from the URI (resume, ``train.init_from``); :func:`export_model` fetches one into a
+there as whole objects: they are written in a local staging folder
+(:func:`dms_ray.train.staging.staging_root`) and uploaded file by file, the local backend's
+under their step's name with ``trainer_state.json`` (the marker) last
+(``dms_ray.train.context.LocalCheckpoints``), Ray Train's by its own upload; they are read back
+from the URI (resume, ``train.init_from``), and :func:`export_model` fetches one into a
 temporary folder first (diffusers opens files by path).
 """
 

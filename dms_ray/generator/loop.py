@@ -9,8 +9,9 @@ checkpoint of the run (same ``name`` and ``--output``), whichever backend wrote 
 ``global_step``; that wins over ``train.init_from`` (UNet weights only, for a fresh start, then
 a validation at step 0 of what it loaded). Checkpoint layout:
 :mod:`dms_ray.generator.checkpoints`; checkpoints are written in a staging folder inside the
-output (``ctx.staging_root``, never the system temp dir) and renamed into place or reported to
-Ray, and removed if that fails (:mod:`dms_ray.train.staging`).
+output (``ctx.staging_root``, never the system temp dir unless the output is on an object
+store, below) and renamed into place or reported to Ray, and removed if that fails
+(:mod:`dms_ray.train.staging`).
 
 ``data.shards``, ``output`` and ``train.init_from`` may be object-store URIs (``s3://…``):
 they go through :mod:`dms_ray.data.storage` (local paths are made absolute, URIs kept as
