@@ -6,7 +6,8 @@
 checkout is "after". Each side runs ``jobs/generate.py`` as a user does, in a fresh process
 (Python start, imports, ``ray.init``, the job), alternating, on the same input:
 
-- ``--samples`` held-out synthetic scenes (64x128), ``--views``, ``--steps``, MLflow off;
+- ``--samples`` held-out synthetic scenes (64x128), ``--views``, ``--steps``, MLflow off,
+  between two runs of the bare sampler (their mean is the baseline);
 - the demo (``conf/generate/default.yaml``: the bundled sample, 5 views, 28 steps), unless
   ``--no-demo``.
 
@@ -64,6 +65,7 @@ def run_job(checkout: Path, args: list[str], out: Path) -> dict[str, float]:
     if summary["failed"]:
         raise SystemExit(f"{checkout}: {summary['failed']} sample(s) failed")
     views = float(summary["views"])
+    print(f"{checkout}: stages {json.dumps(summary.get('stages', {}))}", flush=True)
     return {"wall": wall, "first": first if first is not None else wall, "views": views,
             "rate": views / summary["seconds"], "seconds": summary["seconds"]}
 
@@ -95,11 +97,14 @@ def main() -> None:
         write_stereo_shards(samples, inp, extra_views=SYNTHETIC_VIEW_COLUMNS)
         job_args = ["--input", str(inp), "--model", "tiny", "--views", args.views,
                     "--steps", str(args.steps)]
-        loads.append(os.getloadavg()[0])
-        sampler_s = bare_sampler(gen, samples, views, args.steps, defaults.scheduler,
-                                 defaults.batch_size)
-        for name, checkout in sides.items():
+        sampler_s: list[float] = []  # before and after the two jobs: the machine may drift
+        for name, checkout in [("", None), *sides.items(), ("", None)]:
             loads.append(os.getloadavg()[0])
+            if checkout is None:
+                sampler_s.append(bare_sampler(gen, samples, views, args.steps, defaults.scheduler,
+                                              defaults.batch_size))
+                print("sampler", sampler_s[-1], flush=True)
+                continue
             results[name]["job"] = run_job(checkout, job_args, Path(tmp) / f"{name}-job")
             print(name, "job", results[name]["job"], flush=True)
         if not args.no_demo:
@@ -109,7 +114,7 @@ def main() -> None:
                     checkout, ["--config", "conf/generate/default.yaml"], Path(tmp) / f"{name}-demo")
                 print(name, "demo", results[name]["demo"], flush=True)
         loads.append(os.getloadavg()[0])
-    s_rate = len(samples) * len(views) / sampler_s
+    s_rate = len(samples) * len(views) / (sum(sampler_s) / len(sampler_s))
     rows = ["| side | commit | job views/s | job / sampler | time to first view | job wall "
             "(process) |" + (" demo: time to first view | demo wall |" if not args.no_demo else ""),
             "|---|---|---|---|---|---|" + ("---|---|" if not args.no_demo else "")]
@@ -124,8 +129,9 @@ def main() -> None:
     body = "\n".join([
         f"{args.samples} held-out synthetic samples (64x128), views {args.views} = "
         f"{len(samples) * len(views)} views, {args.steps} steps, scheduler {defaults.scheduler}; "
-        f"bare sampler in this process: {s_rate:.3f} views/s ({sampler_s:.1f} s, "
-        f"{defaults.batch_size} samples a call, model load not timed)."
+        f"bare sampler in this process, before and after the two jobs: {s_rate:.3f} views/s "
+        f"({' and '.join(f'{x:.1f}' for x in sampler_s)} s; {defaults.batch_size} samples a "
+        f"call, torch's default threads, model load not timed)."
         + ("" if args.no_demo else " Demo: `jobs/generate.py --config "
            "conf/generate/default.yaml` (the bundled sample: 5 inputs, 5 views, 28 steps)."),
         "", *rows, "",
