@@ -2,7 +2,8 @@
 generation job's view folder (``data.views``) read from ``s3://``, a run's output (config,
 result, pictures, checkpoints) written there as whole objects, resume and ``train.init_from``
 read back from it, a sweep whose data and views are URIs passing them to its trials
-untouched, and Ray Train keeping its checkpoints in the bucket; against moto's S3 server on
+untouched, Ray Train keeping its checkpoints in the bucket and a sweep whose ``--output`` is
+the bucket (its run folder, Tune's experiment and the trials' folders there); against moto's S3 server on
 loopback (``tests/s3_server.py``). The same runs on the
 local copy are the reference: the URI changes where bytes come from, nothing else."""
 
@@ -167,6 +168,20 @@ def test_sweep_keeps_s3_data_and_views_uris_through_to_its_trials(data, tmp_path
     assert cols == {"right": 1.0, "ll": -1.0, "rr": 2.0, "c": 0.5}
 
 
+def test_sweep_output_uri_refuses_what_cannot_work_before_anything_runs(data):
+    """A sweep output in a missing bucket, or the synthetic set (rendered locally only) with
+    an output URI: a SweepError naming the output, before Ray or MLflow start."""
+    from dms_ray.sweep import SweepConfig, SweepError, run_sweep
+
+    def sweep(*overrides: str) -> None:
+        run_sweep(load_config(SweepConfig, ROOT / "conf" / "sweep" / "debug.yaml", overrides))
+
+    with pytest.raises(SweepError, match="bucket s3://no-such-bucket not found"):
+        sweep("output=s3://no-such-bucket/sweeps", f"data.path={data['s3_shards']}")
+    with pytest.raises(SweepError, match=f"output {S3}/sweeps: the synthetic set"):
+        sweep(f"output={S3}/sweeps")
+
+
 @pytest.mark.ray
 def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_a_sweep_trains_from_it(
         data, s3_env, tmp_path):
@@ -174,9 +189,14 @@ def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_a_sweep_trains_from_i
     S3 settings: Ray Train's storage is the output's bucket (``storage_filesystem``), and the
     same command with one more step resumes from the checkpoint Ray Train stored there. Then
     ``jobs/sweep.py`` on the same cluster: a Tune trial trains from the bucket's shards and
-    views (one trial, r+ll+rr+c) and records the URIs it read."""
+    views (one trial, r+ll+rr+c) and records the URIs it read; the sweep's ``--output`` is the
+    bucket too (run folder, Tune's experiment state, the trial's stage-2 output), found again
+    by listing it."""
     import mlflow
     from local_cluster import LocalCluster
+
+    from dms_ray.sweep import SweepConfig
+    from dms_ray.sweep.driver import unfinished_sweep
 
     out = f"{S3}/runs/ray"
     args = ["jobs/train_depth.py", "--config", "conf/depth/debug.yaml", "--data",
@@ -195,7 +215,7 @@ def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_a_sweep_trains_from_i
             results.append(json.loads(storage.read_bytes(f"{out}/result.json")))
         mlflow_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
         sweep = cluster.run_job([
-            "jobs/sweep.py", "--config", "conf/sweep/debug.yaml", "--output", str(tmp_path / "sw"),
+            "jobs/sweep.py", "--config", "conf/sweep/debug.yaml", "--output", f"{S3}/sweeps",
             "--tracking-uri", mlflow_uri, "--no-compare", f"data.path={data['s3_shards']}",
             f"data.views={data['s3_gen']}", "space.backbone=[stereonet]",
             "space.views=[[r, ll, rr, c]]", "depth.train.max_steps=2",
@@ -204,10 +224,28 @@ def test_ray_train_keeps_its_checkpoints_in_the_bucket_and_a_sweep_trains_from_i
         assert sweep.returncode == 0, log
     finally:
         cluster.stop()
-    (run_dir,) = (tmp_path / "sw").glob("debug_*")
-    (trial,) = json.loads((run_dir / "summary.json").read_text())["trials"]
+    (run_dir,) = storage.find_dirs(f"{S3}/sweeps", "debug_*")
+    (trial,) = json.loads(storage.read_bytes(f"{run_dir}/summary.json"))["trials"]
     assert trial["status"] == "finished"
-    params = mlflow.MlflowClient(mlflow_uri).get_run(trial["run_id"]).data.params
+    sweep_keys = {k.removeprefix(f"{run_dir.removeprefix('s3://')}/") for k in all_keys(run_dir)}
+    tid = trial["trial_id"]
+    assert {"sweep.yaml", "parent_run_id", "summary.json", "tune/debug/tuner.pkl",
+            f"trials/{tid}/config.yaml", f"trials/{tid}/result.json",
+            f"trials/{tid}/best_checkpoint/best.json", f"trials/{tid}/mlflow_run_id"} <= sweep_keys
+    assert any(k.startswith("tune/debug/experiment_state") for k in sweep_keys), sweep_keys
+    assert not Path("s3:").exists() and not list(tmp_path.glob("**/debug_*"))
+    # a re-run finds the sweep by listing the bucket: finished (summary.json) -> not resumed;
+    # without its summary (a killed driver) -> this run folder, its Tune state restorable
+    (tmp_path / "sweep.yaml").write_bytes(storage.read_bytes(f"{run_dir}/sweep.yaml"))
+    cfg = load_config(SweepConfig, tmp_path / "sweep.yaml")
+    assert unfinished_sweep(f"{S3}/sweeps", cfg) is None
+    storage.delete(f"{run_dir}/summary.json")
+    assert unfinished_sweep(f"{S3}/sweeps", cfg) == run_dir
+    client = mlflow.MlflowClient(mlflow_uri)
+    params = client.get_run(trial["run_id"]).data.params
+    # MLflow logged the trial's outputs from the bucket (copied to a local folder first)
+    assert {"checkpoint", "config.yaml", "pictures", "result.json"} <= {
+        a.path for a in client.list_artifacts(trial["run_id"])}
     # the generation job's OUTPUT named, its views/ folder used (as stage 2 does)
     assert (params["data"], params["views_dir"]) == (data["s3_shards"], f"{data['s3_gen']}/views")
     assert params["views"] == "r,ll,rr,c"

@@ -161,11 +161,14 @@ def latest_parent(experiment: str, tracking_uri: str | None) -> str | None:
 
 
 def write_comparison(cfg: CompareConfig) -> int:
-    """Tables and chart of ``cfg.experiment`` into ``cfg.output``, logged to the parent run;
-    prints the table. Exit status 1 when there is nothing to compare."""
+    """Tables and chart of ``cfg.experiment`` into ``cfg.output`` (a folder or an object-store
+    URI: the files are then made locally and uploaded), logged to the parent run; prints the
+    table. Exit status 1 when there is nothing to compare."""
     import sys
 
+    from dms_ray.data import storage
     from dms_ray.data.shards import atomic_write_bytes
+    from dms_ray.sweep.outputs import written_locally
 
     if not cfg.experiment:
         print("compare: error: --experiment is required", file=sys.stderr)
@@ -177,20 +180,22 @@ def write_comparison(cfg: CompareConfig) -> int:
     if not rows:
         print(f"no finished runs with 'backbone' and 'label' params in {cfg.experiment!r}", file=sys.stderr)
         return 1
-    out = Path(cfg.output)
+    out = storage.location(cfg.output)
     md = to_markdown(rows, title=f"{cfg.experiment} ablation")
-    atomic_write_bytes(out / "ablation.md", md.encode())
-    atomic_write_bytes(out / "ablation.csv", to_csv(rows).encode())
-    chart = bar_chart(rows, out / "ablation.png")
-    print(md)
-    print(f"tables: {out}/ablation.md, {out}/ablation.csv; chart: {chart}")
-    if parent:
-        import mlflow
+    with written_locally(out) as local:
+        atomic_write_bytes(local / "ablation.md", md.encode())
+        atomic_write_bytes(local / "ablation.csv", to_csv(rows).encode())
+        bar_chart(rows, local / "ablation.png")
+        print(md)
+        print(f"tables: {storage.join(out, 'ablation.md')}, {storage.join(out, 'ablation.csv')}; "
+              f"chart: {storage.join(out, 'ablation.png')}")
+        if parent:
+            import mlflow
 
-        from dms_ray.tracking import resolve_uri
+            from dms_ray.tracking import resolve_uri
 
-        client = mlflow.MlflowClient(resolve_uri(uri))
-        for f in ("ablation.md", "ablation.csv", "ablation.png"):
-            client.log_artifact(parent, str(out / f), "compare")
-        print(f"logged to parent run {parent}")
+            client = mlflow.MlflowClient(resolve_uri(uri))
+            for f in ("ablation.md", "ablation.csv", "ablation.png"):
+                client.log_artifact(parent, str(local / f), "compare")
+            print(f"logged to parent run {parent}")
     return 0

@@ -1,5 +1,11 @@
 """The sweep driver: :func:`run_sweep` (the plan in :mod:`dms_ray.sweep`), the trial outcomes
-(:func:`collect_outcomes`, :class:`FailureLog`), :class:`SweepResult` and the compare table."""
+(:func:`collect_outcomes`, :class:`FailureLog`), :class:`SweepResult` and the compare table.
+
+The sweep's ``output`` is a local folder or an object-store URI (``s3://bucket/sweeps``): the
+run folder ``OUTPUT/NAME_STAMP`` (``sweep.yaml``, the parent run id, ``summary.json``, the
+failure log, Tune's experiment under ``tune/``, the trials' folders under ``trials/``, the
+compare table) is read and written through :mod:`dms_ray.data.storage`, and Tune is given the
+bucket's pyarrow filesystem (:func:`dms_ray.sweep.outputs.tune_storage`)."""
 
 from __future__ import annotations
 
@@ -17,9 +23,20 @@ from typing import Any
 from ray.tune import Callback
 
 from dms_ray.config import replace, to_dict
+from dms_ray.data import storage
 from dms_ray.data.storage import Location
 from dms_ray.data.views_io import MissingViewError
 from dms_ray.sweep.config import GENERATED, ORACLE, SweepConfig, SweepError, Variant, base_depth_config
+from dms_ray.sweep.outputs import (
+    append_line,
+    check_output,
+    experiment_path,
+    local_files,
+    read_text,
+    tune_storage,
+    write_text,
+    written_locally,
+)
 from dms_ray.sweep.resources import asha_scheduler, max_concurrent, trial_footprint, trial_use_gpu
 from dms_ray.sweep.space import check_params, param_space, trial_label, variants, varying_keys
 from dms_ray.sweep.trial import (
@@ -111,20 +128,20 @@ class SweepResult:
 
 class FailureLog(Callback):
     """A Tune callback (``ray.tune.RunConfig(callbacks=...)``): retries and errors per trial,
-    appended to ``path`` (JSON lines) as they happen, so a restored sweep (whose Tuner brings
-    back a pickled copy of this callback) still counts the retries of its first driver."""
+    appended to ``path`` (JSON lines; a local file or an object) as they happen, so a restored
+    sweep (whose Tuner brings back a pickled copy of this callback) still counts the retries
+    of its first driver."""
 
-    def __init__(self, path: Path) -> None:
-        self.path = Path(path)
+    def __init__(self, path: Location) -> None:
+        self.path = storage.location(path)
 
     def _events(self) -> list[dict[str, str]]:
-        if not self.path.is_file():
+        if not storage.is_file(self.path):
             return []
-        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+        return [json.loads(line) for line in read_text(self.path).splitlines() if line.strip()]
 
     def _append(self, event: dict[str, str]) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(event) + "\n")
+        append_line(self.path, json.dumps(event))
 
     @property
     def retries(self) -> dict[str, int]:
@@ -153,25 +170,31 @@ SWEEP_FILE, PARENT_FILE, SUMMARY_FILE, FAILURES_FILE = (
     "sweep.yaml", "parent_run_id", "summary.json", "failures.jsonl")
 
 
-def unfinished_sweep(root: Path, cfg: SweepConfig) -> Path | None:
-    """The run folder a killed driver of this same sweep left under ``root``: the newest
-    ``NAME_*`` folder, if it has no ``summary.json``, the same ``sweep.yaml``, its parent run
-    recorded and a restorable Tune experiment; else None (a new sweep starts)."""
+def unfinished_sweep(root: Location, cfg: SweepConfig) -> Location | None:
+    """The run folder a killed driver of this same sweep left under ``root`` (a folder, or a
+    URI whose prefix is listed): the newest ``NAME_*`` folder, if it has no ``summary.json``,
+    the same ``sweep.yaml``, its parent run recorded and a restorable Tune experiment; else
+    None (a new sweep starts)."""
     from ray import tune
 
     from dms_ray.config import dump_yaml
 
-    folders = sorted(p for p in root.glob(f"{cfg.name}_*") if (p / SWEEP_FILE).is_file())
-    if not cfg.resume or not folders:
+    if not cfg.resume:
+        return None
+    folders = [p for p in storage.find_dirs(root, f"{cfg.name}_*")
+               if storage.is_file(storage.join(p, SWEEP_FILE))]
+    if not folders:
         return None
     newest = folders[-1]
-    if (newest / SUMMARY_FILE).exists() or not (newest / PARENT_FILE).is_file():
+    if storage.exists(storage.join(newest, SUMMARY_FILE)) or \
+            not storage.is_file(storage.join(newest, PARENT_FILE)):
         return None
-    if (newest / SWEEP_FILE).read_text() != dump_yaml(cfg):
+    if read_text(storage.join(newest, SWEEP_FILE)) != dump_yaml(cfg):
         log.warning("sweep %s: %s was not finished but its sweep.yaml differs from this "
                     "config; starting a new sweep", cfg.name, newest)
         return None
-    if not tune.Tuner.can_restore(str(newest / "tune" / cfg.name)):
+    path, fs = experiment_path(newest, cfg.name)
+    if not tune.Tuner.can_restore(path, storage_filesystem=fs):
         return None
     return newest
 
@@ -195,7 +218,8 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
 
     t0 = time.perf_counter()
     # 1. resolve the config, data and space
-    root = Path(cfg.output).expanduser().resolve()  # relative to the current folder
+    root = storage.absolute(cfg.output)  # a local one relative to the current folder
+    check_output(root)
     base = base_depth_config(cfg)
     stereo, views = prepare_data(cfg, base, root)
     base = replace(base, **{"data.path": str(stereo), "data.views": views,
@@ -220,11 +244,12 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
     scheduler = asha_scheduler(cfg.scheduler, base, len(train_ids)) if cfg.scheduler.asha else None
     space = param_space(cfg, rows, backbones)
     run_dir = unfinished_sweep(root, cfg)
-    resumed = (run_dir / PARENT_FILE).read_text().strip() if run_dir is not None else None
+    resumed = read_text(storage.join(run_dir, PARENT_FILE)).strip() if run_dir is not None \
+        else None
     if run_dir is None:
-        run_dir = root / f"{cfg.name}_{time.strftime('%Y%m%d-%H%M%S')}"
-        run_dir.mkdir(parents=True, exist_ok=True)
-        dump_yaml(cfg, run_dir / SWEEP_FILE)
+        run_dir = storage.join(root, f"{cfg.name}_{time.strftime('%Y%m%d-%H%M%S')}")
+        storage.make_dirs(run_dir)
+        write_text(storage.join(run_dir, SWEEP_FILE), dump_yaml(cfg))
     else:
         log.info("sweep %s: resuming %s (its driver did not finish; parent run %s)",
                  cfg.name, run_dir, resumed)
@@ -244,9 +269,9 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
                             parent_run_id=None if resumed else cfg.tracking.parent_run_id
                             ) as parent:
         parent_id = parent.info.run_id
-        (run_dir / PARENT_FILE).write_text(parent_id)
+        write_text(storage.join(run_dir, PARENT_FILE), parent_id)
         constants = {
-            "depth": to_dict(base), "trials_root": str(run_dir / "trials"),
+            "depth": to_dict(base), "trials_root": str(storage.join(run_dir, "trials")),
             "experiment": cfg.tracking.experiment, "tracking_uri": uri,
             "parent_run_id": parent_id, "mode": mode, "threads": cfg.resources.torch_threads,
             "metric": cfg.scheduler.metric, "metric_mode": cfg.scheduler.mode,
@@ -254,7 +279,7 @@ def run_sweep(cfg: SweepConfig, *, generate_missing: bool = False,
             "name": cfg.name, "varying": varying_keys(cfg.space),
             "variants": {r.label: {"use": list(r.use), "order": r.order} for r in rows},
         }
-        failures = FailureLog(run_dir / FAILURES_FILE)
+        failures = FailureLog(storage.join(run_dir, FAILURES_FILE))
         grid = _tuner(cfg, constants, request, space, scheduler, concurrent, run_dir,
                       failures, restore=resumed is not None).fit()
 
@@ -316,7 +341,7 @@ def _trial_resources(cfg: SweepConfig, base: Any) -> tuple[Any, str, dict[str, f
 
 
 def _tuner(cfg: SweepConfig, constants: dict[str, Any], request: dict[str, float],
-           space: dict[str, Any], scheduler: Any, concurrent: int, run_dir: Path,
+           space: dict[str, Any], scheduler: Any, concurrent: int, run_dir: Location,
            failures: FailureLog, restore: bool = False) -> Any:
     """The Tune ``Tuner`` of the sweep: :func:`sweep_trial` bound to ``constants``. With
     ``restore``, the experiment a killed driver left in ``run_dir`` (``Tuner.restore``):
@@ -326,9 +351,10 @@ def _tuner(cfg: SweepConfig, constants: dict[str, Any], request: dict[str, float
 
     trainable = tune.with_resources(tune.with_parameters(sweep_trial, context=constants), request)
     if restore:
-        return tune.Tuner.restore(str(run_dir / "tune" / cfg.name), trainable,
-                                  resume_unfinished=True, resume_errored=True,
-                                  param_space=space)
+        path, fs = experiment_path(run_dir, cfg.name)
+        return tune.Tuner.restore(path, trainable, resume_unfinished=True, resume_errored=True,
+                                  param_space=space, storage_filesystem=fs)
+    storage_path, storage_fs = tune_storage(run_dir)
     return tune.Tuner(
         trainable,
         param_space=space,
@@ -343,14 +369,15 @@ def _tuner(cfg: SweepConfig, constants: dict[str, Any], request: dict[str, float
             trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
         ),
         run_config=tune.RunConfig(
-            name=cfg.name, storage_path=str(run_dir / "tune"), callbacks=[failures],
+            name=cfg.name, storage_path=storage_path, storage_filesystem=storage_fs,
+            callbacks=[failures],
             failure_config=tune.FailureConfig(max_failures=cfg.max_failures), verbose=1,
         ),
     )
 
 
 def _sweep_result(cfg: SweepConfig, grid: Any, failures: FailureLog, constants: dict[str, Any],
-                  run_dir: Path, stereo: Location, views: str, compare: bool) -> SweepResult:
+                  run_dir: Location, stereo: Location, views: str, compare: bool) -> SweepResult:
     """The outcomes of a fitted sweep (``constants``: the trials' context), logged to the
     active parent run with ``summary.json``, ``sweep.yaml`` and, if ``compare``, the compare
     table."""
@@ -358,7 +385,8 @@ def _sweep_result(cfg: SweepConfig, grid: Any, failures: FailureLog, constants: 
 
     uri, parent_id = constants["tracking_uri"], constants["parent_run_id"]
     trials = collect_outcomes(grid, failures, uri, cfg.tracking.experiment, parent_id,
-                              constants["varying"], run_dir / "trials", cfg.scheduler.metric)
+                              constants["varying"], storage.join(run_dir, "trials"),
+                              cfg.scheduler.metric)
     tracking.log_metrics({"trials": len(trials),
                           "trials_finished": sum(t.status == "finished" for t in trials),
                           "trials_failed": sum(t.status == "failed" for t in trials)})
@@ -366,12 +394,13 @@ def _sweep_result(cfg: SweepConfig, grid: Any, failures: FailureLog, constants: 
                          trials, 0.0)
     summary = {"parent_run_id": parent_id, "tracking_uri": uri, "data": str(stereo),
                "views": views, "trials": [dataclasses.asdict(t) for t in trials]}
-    (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
-    tracking.log_artifact(run_dir / SUMMARY_FILE)
-    tracking.log_artifact(run_dir / SWEEP_FILE)
+    write_text(storage.join(run_dir, SUMMARY_FILE), json.dumps(summary, indent=2))
+    with local_files(run_dir, [SUMMARY_FILE, SWEEP_FILE]) as local:  # MLflow logs local files
+        tracking.log_artifact(local / SUMMARY_FILE)
+        tracking.log_artifact(local / SWEEP_FILE)
     if compare and result.finished:
         result.compare_markdown = compare_sweep(cfg.tracking.experiment, uri, parent_id,
-                                                run_dir / "compare")
+                                                storage.join(run_dir, "compare"))
     return result
 
 
@@ -380,7 +409,7 @@ def _trial_name(trial: Any) -> str:
 
 
 def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: str,
-                     parent_id: str, varying: Sequence[str], trials_root: Path,
+                     parent_id: str, varying: Sequence[str], trials_root: Location,
                      metric: str) -> list[TrialOutcome]:
     """One outcome per trial from the ResultGrid and the nested MLflow runs, each run ended
     and tagged ``sweep.status``: ``finished`` (FINISHED; a trial Tune stopped right after its
@@ -410,8 +439,9 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
             status = "early_stopped"
         elif run.data.tags.get("sweep.status") == "finished":
             status = "finished"
-        elif completed_training(client, run.info.run_id, trials_root / trial_id, metric):
-            log_outputs(client, run.info.run_id, trials_root / trial_id, metric)
+        elif completed_training(client, run.info.run_id, storage.join(trials_root, trial_id),
+                                metric):
+            log_outputs(client, run.info.run_id, storage.join(trials_root, trial_id), metric)
             status = "finished"
         else:
             status = "early_stopped"
@@ -430,9 +460,10 @@ def collect_outcomes(grid: Any, failures: Any, tracking_uri: str, experiment: st
     return out
 
 
-def compare_sweep(experiment: str, tracking_uri: str, parent_id: str, folder: Path) -> str:
+def compare_sweep(experiment: str, tracking_uri: str, parent_id: str, folder: Location) -> str:
     """The ablation table of this sweep's finished trials (Markdown + CSV + bar chart in
-    ``folder``, also logged to the parent run under ``compare/``); returns the Markdown."""
+    ``folder``, a local folder or a URI, also logged to the parent run under ``compare/``);
+    returns the Markdown."""
     from dms_ray import tracking
     from dms_ray.data.shards import atomic_write_bytes
     from dms_ray.sweep import compare
@@ -441,8 +472,9 @@ def compare_sweep(experiment: str, tracking_uri: str, parent_id: str, folder: Pa
     if not rows:
         return ""
     md = compare.to_markdown(rows, title=f"{experiment} ablation")
-    atomic_write_bytes(folder / "ablation.md", md.encode())
-    atomic_write_bytes(folder / "ablation.csv", compare.to_csv(rows).encode())
-    compare.bar_chart(rows, folder / "ablation.png")
-    tracking.log_artifact(folder, "compare")
+    with written_locally(folder) as local:  # a URI's files are made locally, then uploaded
+        atomic_write_bytes(local / "ablation.md", md.encode())
+        atomic_write_bytes(local / "ablation.csv", compare.to_csv(rows).encode())
+        compare.bar_chart(rows, local / "ablation.png")
+        tracking.log_artifact(local, "compare")
     return md

@@ -29,10 +29,11 @@ from dms_ray.views import ViewSpec, parse_views
 log = logging.getLogger(__name__)
 
 
-def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Location, str]:
+def prepare_data(cfg: SweepConfig, base: Any, root: Location) -> tuple[Location, str]:
     """(stereo shards, view source): the sweep's, else the depth config's, else a synthetic set
     rendered into ``OUTPUT/data`` (reused when it exists) with its oracle views. A URI stays a
-    URI (:func:`resolve_location`)."""
+    URI (:func:`resolve_location`). The synthetic set is rendered into a local folder only: an
+    output on an object store needs ``data.path`` (:class:`SweepError` otherwise)."""
     from dms_ray.data.shards import part_files
     from dms_ray.data.synthetic_set import write_synthetic_shards
 
@@ -42,9 +43,13 @@ def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Location, str
         stereo = storage.location(resolve_location(path))
         if not storage.exists(stereo) or (storage.is_dir(stereo) and not part_files(stereo)):
             raise SweepError(f"data.path {path}: no stereo shards at {stereo}")
+    elif storage.is_uri(root):
+        raise SweepError(f"output {root}: the synthetic set is rendered into a local "
+                         f"OUTPUT/data, not an object store; give data.path (shards, may be "
+                         f"s3://…) or a local output")
     else:
         s = cfg.data.synthetic
-        stereo = root / "data" / f"synthetic_{s.height}x{s.width}_n{s.num}_seed{s.seed}"
+        stereo = Path(root) / "data" / f"synthetic_{s.height}x{s.width}_n{s.num}_seed{s.seed}"
         if not (stereo.is_dir() and part_files(stereo)) or not _has_every_view(stereo):
             shutil.rmtree(stereo, ignore_errors=True)  # absent, or rendered with fewer views
             log.info("rendering %d synthetic scenes (%dx%d) into %s", s.num, s.height, s.width,
@@ -52,7 +57,7 @@ def prepare_data(cfg: SweepConfig, base: Any, root: Path) -> tuple[Location, str
             write_synthetic_shards(stereo, s.num, s.height, s.width, seed=s.seed,
                                    val_fraction=s.val_fraction)
     if views == GENERATED:
-        views = str(root / "generated" / "views")
+        views = str(storage.join(root, "generated", "views"))
     elif views != ORACLE:
         views = resolve_location(views)
         if storage.is_dir(views) and not storage.list_files(views) \
