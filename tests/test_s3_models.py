@@ -4,8 +4,11 @@ same folder on disk (moto's S3 server on loopback, ``tests/s3_server.py``)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+import torch
 from s3_server import BUCKET, upload
 
 from dms_ray.data import storage
@@ -65,3 +68,21 @@ def test_a_model_uri_samples_exactly_as_the_folder_on_disk(model_uri, tmp_path, 
                            scheduler="ddim", sample_ids=["s0"])
     for view in ("ll", "c"):
         np.testing.assert_array_equal(ours[0][view], local[0][view])
+
+
+def test_a_pretrained_model_uri_for_training_loads_from_its_copy(model_uri, tmp_path, monkeypatch):
+    from dms_ray.config import load_config
+    from dms_ray.generator.build import build_model, check_model_source, pretrained_folder
+    from dms_ray.generator.config import GeneratorJobConfig
+
+    monkeypatch.setenv(storage.CACHE_ENV, str(tmp_path))
+    check_model_source(model_uri)  # the driver's early check reads the copy's configs
+    folder = pretrained_folder(model_uri)
+    assert folder.startswith(str(tmp_path)) and _files(Path(folder)) == _files(ASSETS / "tiny")
+    cfg = load_config(GeneratorJobConfig, None, [f"model.pretrained={model_uri}"])
+    model = build_model(cfg)
+    bundled = build_model(load_config(GeneratorJobConfig, None, ["model.pretrained=tiny"]))
+    for (k, a), (_, b) in zip(model.unet.state_dict().items(), bundled.unet.state_dict().items()):
+        assert torch.equal(a, b), k
+    with pytest.raises(FileNotFoundError):
+        pretrained_folder(f"s3://{BUCKET}/models/no-such-model")

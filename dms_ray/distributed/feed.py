@@ -20,10 +20,10 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
-import pyarrow as pa
 import ray
-from ray.data.block import BlockMetadata
-from ray.data.datasource import Datasource, ReadTask
+
+# Ray Data and pyarrow are imported where they are used, not here: the feed actor's process
+# imports this module, and it starts beside the actors that are importing torch (2 cores).
 
 
 @ray.remote(num_cpus=0)
@@ -59,31 +59,26 @@ class UnitFeed:
         return self.units[i] if i < len(self.units) else None
 
 
-class FeedSource(Datasource):
-    """One read task yielding the feed's units in order, one block per unit."""
+def feed_source(feed: Any) -> Any:
+    """A Ray Data ``Datasource`` of one read task yielding ``feed``'s units in order, one block
+    per unit."""
+    import pyarrow as pa
+    from ray.data.block import BlockMetadata
+    from ray.data.datasource import Datasource, ReadTask
 
-    def __init__(self, feed: Any) -> None:
-        self.feed = feed
+    class FeedSource(Datasource):
+        def estimate_inmemory_data_size(self) -> int | None:
+            return None
 
-    def estimate_inmemory_data_size(self) -> int | None:
-        return None
+        def get_read_tasks(self, parallelism: int, per_task_row_limit: int | None = None,
+                           data_context: Any = None) -> list[ReadTask]:
+            def read() -> Any:
+                i = 0
+                while (unit := ray.get(feed.get.remote(i))) is not None:
+                    yield pa.Table.from_pylist([unit])
+                    i += 1
 
-    def get_read_tasks(self, parallelism: int, per_task_row_limit: int | None = None,
-                       data_context: Any = None) -> list[ReadTask]:
-        feed = self.feed
+            return [ReadTask(read, BlockMetadata(num_rows=None, size_bytes=None, exec_stats=None,
+                                                 input_files=None))]
 
-        def read() -> Any:
-            i = 0
-            while (unit := ray.get(feed.get.remote(i))) is not None:
-                yield pa.Table.from_pylist([unit])
-                i += 1
-
-        return [ReadTask(read, BlockMetadata(num_rows=None, size_bytes=None, exec_stats=None,
-                                             input_files=None))]
-
-
-def feed_in_chunks(feed: Any, rows: list[dict[str, Any]], chunk: int = 512) -> None:
-    """Put ``rows`` into ``feed`` ``chunk`` at a time (the first units can start while the
-    driver sends the rest; one call per unit would cost a round trip each)."""
-    for i in range(0, len(rows), chunk):
-        ray.get(feed.put.remote(rows[i:i + chunk]))
+    return FeedSource()

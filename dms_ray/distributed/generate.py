@@ -57,7 +57,7 @@ from dms_ray.distributed.cluster import (
     node_resources,
     use_gpus,
 )
-from dms_ray.distributed.feed import FeedSource, UnitFeed
+from dms_ray.distributed.feed import UnitFeed, feed_source
 from dms_ray.generate.inputs import bundled_sample_shards, detect_dataset, list_shard_input
 from dms_ray.generate.lease import acquire
 from dms_ray.generate.outputs import (
@@ -361,7 +361,7 @@ class _Pipeline:
         # a read into read_op_min_num_blocks (200). A 1-byte target makes every row its own
         # block (a decode task returns a unit as one row, so no unit is ever split), and
         # override_num_blocks=1 keeps the one read whole.
-        ds = ray.data.read_datasource(FeedSource(self.feed), num_cpus=0, override_num_blocks=1)
+        ds = ray.data.read_datasource(feed_source(self.feed), num_cpus=0, override_num_blocks=1)
         ds.context.target_max_block_size = 1
         ds = ds.map_batches(PrepareUnits(loader), batch_size=None, num_cpus=cfg.decode_cpus)
         # Ray Data spreads actors over the nodes by default; calls_per_actor: why 1 or 2 (also

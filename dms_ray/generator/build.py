@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import torch
 
+from dms_ray.data import storage
 from dms_ray.generator.checkpoints import check_init_arch, init_source, init_unet
 from dms_ray.generator.config import NEW_TINY, GeneratorJobConfig
 from dms_ray.generator.model import DMSModel, inspect_model_folder, load, load_sd
@@ -13,11 +14,20 @@ from dms_ray.generator.tiny import build_tiny
 from dms_ray.generator.training import StepSettings
 
 
+def pretrained_folder(pretrained: str) -> str:
+    """``model.pretrained`` as a local folder: a URI (``s3://…/sd2``) is read from its local
+    copy (:func:`dms_ray.data.storage.local_copy`: fetched once per machine, again only when the
+    store's listing changes); the presets and local paths as given."""
+    if pretrained in (NEW_TINY, "tiny") or not storage.is_uri(pretrained):
+        return pretrained
+    return str(storage.local_copy(pretrained))
+
+
 def check_model_source(pretrained: str) -> None:
     """Fail fast on a model folder that is missing a component or has a non-DMS UNet."""
     if pretrained in (NEW_TINY, "tiny"):
         return
-    inspect_model_folder(pretrained)
+    inspect_model_folder(pretrained_folder(pretrained))
 
 
 def build_model(cfg: GeneratorJobConfig) -> DMSModel:
@@ -27,7 +37,7 @@ def build_model(cfg: GeneratorJobConfig) -> DMSModel:
     elif m.pretrained == "tiny":
         model = load("tiny", m.prediction_type)
     else:
-        model = load_sd(m.pretrained, m.prediction_type, m.widen_mode)
+        model = load_sd(pretrained_folder(m.pretrained), m.prediction_type, m.widen_mode)
     if m.conventions != "auto":  # training tokenises as the model will be sampled
         model.conventions = m.conventions
     if m.gradient_checkpointing:
@@ -42,7 +52,7 @@ def check_init_from(cfg: GeneratorJobConfig) -> None:
     if cfg.model.pretrained in (NEW_TINY, "tiny"):
         init_unet(build_model(cfg).unet, cfg)
     else:
-        check_init_arch(init_source(cfg.train.init_from)[0], cfg.model.pretrained)
+        check_init_arch(init_source(cfg.train.init_from)[0], pretrained_folder(cfg.model.pretrained))
 
 
 def resolve_mixed_precision(mode: str, device: torch.device) -> str:

@@ -16,8 +16,9 @@ NEW_TINY = "new:tiny"
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """pretrained: ``new:tiny`` (fresh tiny preset), ``tiny`` (the bundled model) or a local
-    SD-family / DMS folder (e.g. ``/models/stable-diffusion-2``)."""
+    """pretrained: ``new:tiny`` (fresh tiny preset), ``tiny`` (the bundled model) or an
+    SD-family / DMS folder (e.g. ``/models/stable-diffusion-2``, or a URI such as
+    ``s3://models/sd2``: read from its local copy on each machine)."""
 
     pretrained: str = NEW_TINY
     prediction_type: str | None = None  # None = read from the scheduler config
