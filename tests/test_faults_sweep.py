@@ -32,6 +32,18 @@ def _trials(out: Path) -> list[Path]:
     return sorted(out.glob("debug_*/trials/*"), key=lambda p: p.stat().st_mtime)
 
 
+def _tune_finished(out: Path) -> int:
+    """Trials Tune's saved experiment state records as TERMINATED: Tune saves it every few
+    seconds, so a trial that just ended may still read RUNNING there (a driver killed then
+    rightly runs it again on resume: the state it restores is the saved one)."""
+    files = sorted(out.glob("debug_*/tune/debug/experiment_state-*.json"))
+    try:
+        trials = json.loads(files[-1].read_text())["trial_data"] if files else []
+        return sum(json.loads(t[0])["status"] == "TERMINATED" for t in trials)
+    except (OSError, ValueError, KeyError, IndexError):  # being written: read again later
+        return 0
+
+
 def _attempts(trial: Path) -> int:
     return len((trial / "attempts").read_text().splitlines())
 
@@ -41,9 +53,11 @@ def test_killed_sweep_driver_resumes_without_rerunning_finished_trials(cluster, 
 
     out, uri = tmp_path / "out", f"sqlite:///{tmp_path / 'mlflow.db'}"
     job = cluster.run_job(_args(out, uri))
-    # the trials run one at a time: the second trial has a checkpoint -> the first finished
+    # the trials run one at a time: the second trial has a checkpoint -> the first finished,
+    # and Tune's saved state says so
     wait_for(lambda: len(_trials(out)) == 2 and any(
-        (_trials(out)[1] / "checkpoints").glob("checkpoint_*")), 600, "trial 2's checkpoint", job)
+        (_trials(out)[1] / "checkpoints").glob("checkpoint_*")) and _tune_finished(out) == 1,
+        600, "trial 2's checkpoint with trial 1 recorded as finished", job)
     job.send_signal(signal.SIGKILL)
     job.wait(timeout=60)
     run_dirs = list(out.glob("debug_*"))

@@ -30,6 +30,7 @@ its content name and resume and the count come from listing (docs/SCALING.md, "O
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -214,8 +215,9 @@ def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
             pipeline.put(units, plan.todo, sources, frozenset(todo[: cfg.pictures]))
     except BaseException:
         if pipeline is not None:  # a planning error ends the started pipeline, then propagates
-            pipeline.close()
-            pipeline.wait(began)
+            with contextlib.suppress(Exception):
+                pipeline.close()
+                pipeline.wait(began)
         raise
     if pipeline is not None:
         pipeline.close()
@@ -355,11 +357,11 @@ class _Pipeline:
         here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
         self.feed = UnitFeed.options(scheduling_strategy=here).remote()
         self.fed = 0
-        # each block is one fed unit: its own ids, views, sources and picture choice
-        # One block per unit, passed on as soon as it is fed: Ray Data gathers a task's output
-        # into blocks of its target size (128 MiB: the whole feed, held to the end) and splits
-        # a read into read_op_min_num_blocks (200). A 1-byte target makes every row its own
-        # block (a decode task returns a unit as one row, so no unit is ever split), and
+        # One block per fed unit (its own ids, views, sources and picture choice), passed on
+        # as soon as it is fed: Ray Data gathers a task's output into blocks of its target
+        # size (128 MiB: the whole feed, held to the end) and splits a read into
+        # read_op_min_num_blocks (200). A 1-byte target makes every row its own block (a
+        # decode task returns a unit as one row, so no unit is ever split), and
         # override_num_blocks=1 keeps the one read whole.
         ds = ray.data.read_datasource(feed_source(self.feed), num_cpus=0, override_num_blocks=1)
         ds.context.target_max_block_size = 1

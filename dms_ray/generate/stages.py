@@ -173,8 +173,10 @@ class PrepareUnits:
 
 
 class ViewWriter:
-    """Loads the generator once, then per batch of raw rows generates the views still to do,
-    writes them as one Parquet part atomically and returns status rows (``STATUS_SCHEMA``).
+    """Loads the generator once, then per batch of units (:class:`PrepareUnits` rows) generates
+    the views still to do, writes them as one Parquet part atomically and returns status rows
+    (``STATUS_SCHEMA``). Contact sheets are made for the samples in ``picture_ids`` and those
+    whose row says ``picture`` (the job's driver chooses them per unit).
 
     ``threads`` > 0 sets torch's CPU threads first (the actor's CPUs: Ray's default of
     ``OMP_NUM_THREADS`` is their floor). Calls may run concurrently (one thread each): sampling
