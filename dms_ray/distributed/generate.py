@@ -79,6 +79,7 @@ from dms_ray.generate.plan import (
 )
 from dms_ray.generate.progress import Progress
 from dms_ray.generate.stages import PrepareUnits, ViewWriter, unit_rows
+from dms_ray.generator.conventions import Conventions
 
 log = logging.getLogger(__name__)
 
@@ -196,14 +197,15 @@ def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
     ids, sources, loader, list_errors = _list_input(cfg, output, pixels)
     n_inputs = len(ids) + len(list_errors)  # an unreadable shard file counts as one input
     gen_id = generator_id(cfg.model, cfg.unet)
-    keys = view_keys(cfg, gen_id, run_conventions(cfg))
+    conventions = run_conventions(cfg)  # once: a URI model's folder is listed for it
+    keys = view_keys(cfg, gen_id, conventions)
     # the actors start (and load the model) now, while the driver scans OUTPUT and plans
     pipeline = None
     if cfg.start_actors == "early" and ids:
         pipeline = _Pipeline(cfg, loader, gen_id, keys, -(-len(ids) // cfg.batch_size), progress)
     try:
         # 3. resume: keep only what is missing for these parameters
-        plan, before = _plan(cfg, output, ids, list_errors, gen_id, keys)
+        plan, before = _plan(cfg, output, ids, list_errors, gen_id, keys, conventions)
         todo = list(plan.todo)
         units = work_units(todo, cfg.batch_size,
                            pixels if all(pixels.get(s) for s in todo) else None)
@@ -232,7 +234,7 @@ def _generate(cfg: GenerateConfig, output: Location, progress: bool) -> Summary:
     summary, errors = account(output, plan, keys, before, status, n_inputs, aborted)
     summary.seconds = time.perf_counter() - t0
     summary.stages = {**stages, "plan_s": plan_s, "account_s": time.perf_counter() - t_account}
-    summary.conventions = run_conventions(cfg).describe(cfg.pad_to)
+    summary.conventions = conventions.describe(cfg.pad_to)
     write_errors(output, errors)
     summary.write(output)
     if cfg.tracking.enabled:
@@ -311,8 +313,8 @@ def _list_input(cfg: GenerateConfig, output: Location, pixels: dict[str, int]
 
 
 def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
-          list_errors: list[dict[str, str]], gen_id: str, keys: dict[str, str]
-          ) -> tuple[Plan, dict[tuple[str, str], str]]:
+          list_errors: list[dict[str, str]], gen_id: str, keys: dict[str, str],
+          conventions: Conventions) -> tuple[Plan, dict[tuple[str, str], str]]:
     """(the plan of what is missing, the views on disk before this run); writes
     ``manifest.json`` and ``config.yaml``."""
     views_dir = storage.join(output, "views")
@@ -325,7 +327,7 @@ def _plan(cfg: GenerateConfig, output: Location, ids: list[str],
     plan = plan_work(ids, keys, before, cfg.overwrite, output)
     plan.errors = quarantined + list_errors
     manifest = {"generator": gen_id, "model": cfg.model, "unet": cfg.unet,
-                "conventions": run_conventions(cfg).describe(cfg.pad_to),
+                "conventions": conventions.describe(cfg.pad_to),
                 "views": {n: s.position for n, s in cfg.specs.items()},
                 "steps": cfg.steps, "scheduler": cfg.scheduler, "seed": cfg.seed, "params_keys": keys}
     storage.write_bytes(storage.join(output, "manifest.json"),

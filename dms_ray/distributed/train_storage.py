@@ -18,11 +18,12 @@ from dms_ray.data import storage
 from dms_ray.data.storage import Location
 
 
-def ray_storage(output: Location) -> tuple[str, Any]:
-    """``(storage_path, storage_filesystem)`` of Ray Train's ``RunConfig`` for a run's output:
-    ``OUTPUT/ray`` absolute and no filesystem (Ray's local one) for a folder; for a URI the
-    path within the bucket and its pyarrow filesystem (:func:`dms_ray.data.storage.resolve`)."""
-    root = storage.join(storage.absolute(output), "ray")
+def ray_storage(output: Location, folder: str = "ray") -> tuple[str, Any]:
+    """``(storage_path, storage_filesystem)`` of a Ray Train or Tune ``RunConfig`` for
+    ``OUTPUT/folder``: absolute and no filesystem (Ray's local one) for a local output; for a
+    URI the path within the bucket and its pyarrow filesystem
+    (:func:`dms_ray.data.storage.resolve`)."""
+    root = storage.join(storage.absolute(output), folder)
     if not storage.is_uri(root):
         return str(root), None
     fs, path = storage.resolve(root)

@@ -18,6 +18,7 @@ from typing import Any
 
 from dms_ray.data import storage
 from dms_ray.data.storage import Location
+from dms_ray.distributed.train_storage import ray_storage
 
 TUNE_DIR = "tune"  # Tune's experiment folder in the run folder: RUN/tune/NAME
 
@@ -45,11 +46,7 @@ def tune_storage(run_dir: Location) -> tuple[str, Any]:
     absolute path and no filesystem (Tune's local one) for a folder; for a URI the path within
     the bucket and its pyarrow filesystem (:func:`dms_ray.data.storage.resolve`), so Tune's
     experiment state and trial checkpoints reach the store with the job's S3 settings."""
-    root = storage.join(run_dir, TUNE_DIR)
-    if not storage.is_uri(root):
-        return str(root), None
-    fs, path = storage.resolve(root)
-    return path, fs
+    return ray_storage(run_dir, TUNE_DIR)
 
 
 def experiment_path(run_dir: Location, name: str) -> tuple[str, Any]:
